@@ -1,0 +1,1 @@
+"""Training-side package: synthetic world, dataset, torch model, baselines, evaluation, ONNX export."""

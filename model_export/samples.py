@@ -1,0 +1,94 @@
+"""On-disk format of pre-rendered training samples, and its reader.
+
+Written by ``model_export.dataset`` (from tracks + maps), read by training, baselines and
+evaluation. One folder per raster preset: ``DATA/samples/<preset>/``, holding for each split
+(``train``, ``val``, ``test``):
+
+* ``<split>.npz`` — arrays with N samples:
+
+  ============== ================ ===========================================================
+  key            dtype, shape     meaning
+  ============== ================ ===========================================================
+  state          float32 (N, 3)   newest resampled state: speed m/s, accel m/s², yaw_rate rad/s
+  history        float32 (N, k, 7) resampled history, oldest first, site frame:
+                                  t_rel_s (0 at newest), x_m, y_m, heading_rad, speed_mps,
+                                  accel_mps2, yaw_rate_radps; rows before the first real state
+                                  are NaN (short histories are front-padded)
+  history_len    int16 (N,)       number of real rows in ``history`` (1..k)
+  pose           float64 (N, 3)   newest x_m, y_m, heading_rad in the site frame
+  future         float32 (N, H, 2) ground-truth future positions, **agent frame**, metres
+  future_site    float64 (N, H, 2) the same in the site frame
+  site           int16 (N,)       index into ``meta.json``'s ``sites``
+  track_id       int32 (N,)       track of the sample
+  t              float64 (N,)     time of the newest state, seconds
+  vehicle        int8 (N,)        index into ``meta.json``'s ``vehicle_types``
+  length_m       float32 (N,)     vehicle length
+  width_m        float32 (N,)     vehicle width
+  manoeuvre      int8 (N,)        index into ``meta.json``'s ``manoeuvres``
+  ============== ================ ===========================================================
+
+* ``<split>_raster.u8`` — a raw ``uint8`` memory-mappable array of shape (N, S, S, 3), RGB,
+  the output of :func:`service.raster.rasterize` for each sample.
+* ``meta.json`` — the RasterSpec, horizon, step, split sizes, ``sites`` (per split),
+  ``vehicle_types``, ``manoeuvres`` and the dataset's content hash.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from service.raster import RasterSpec
+
+SPLITS = ("train", "val", "test")
+MANOEUVRES = ("straight", "left", "right", "u_turn", "stop")
+VEHICLE_TYPES = ("pickup", "dump_truck", "haul_truck")
+
+
+@dataclass
+class SampleSet:
+    """One split of pre-rendered samples. ``rasters`` is a read-only memmap (N, S, S, 3) uint8."""
+
+    split: str
+    spec: RasterSpec
+    meta: dict[str, Any]
+    arrays: dict[str, npt.NDArray[Any]]
+    rasters: npt.NDArray[np.uint8]
+
+    def __len__(self) -> int:
+        return int(self.arrays["state"].shape[0])
+
+    @property
+    def horizon_steps(self) -> int:
+        return int(self.arrays["future"].shape[1])
+
+    @classmethod
+    def load(cls, folder: str | Path, split: str) -> "SampleSet":
+        """Open ``folder/<split>.npz`` and its raster memmap; ``ValueError`` if shapes disagree."""
+        folder = Path(folder)
+        if split not in SPLITS:
+            raise ValueError(f"split {split!r} is not one of {SPLITS}")
+        meta_path = folder / "meta.json"
+        if not meta_path.is_file():
+            raise ValueError(f"{meta_path}: missing; build the samples with python -m model_export.dataset")
+        meta = json.loads(meta_path.read_text())
+        spec = RasterSpec.model_validate(meta["raster_spec"])
+        with np.load(folder / f"{split}.npz") as z:
+            arrays = {k: z[k] for k in z.files}
+        n = int(arrays["state"].shape[0])
+        raster_path = folder / f"{split}_raster.u8"
+        expected = n * spec.size_px * spec.size_px * 3
+        size = raster_path.stat().st_size if raster_path.exists() else -1
+        if size != expected:
+            raise ValueError(f"{raster_path}: {size} bytes, expected {expected} for {n} samples of {spec.size_px} px")
+        rasters: npt.NDArray[np.uint8]
+        if n == 0:
+            rasters = np.zeros((0, spec.size_px, spec.size_px, 3), dtype=np.uint8)
+        else:
+            rasters = np.memmap(raster_path, dtype=np.uint8, mode="r", shape=(n, spec.size_px, spec.size_px, 3))
+        return cls(split=split, spec=spec, meta=meta, arrays=arrays, rasters=rasters)

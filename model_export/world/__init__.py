@@ -1,0 +1,1 @@
+"""Procedural open-pit mine sites and human driving on them."""

@@ -1,0 +1,206 @@
+"""History validation and resampling onto the model's time grid.
+
+Input: a vehicle's states oldest first, at any rate — ``t`` seconds, ``x``/``y`` site-frame
+metres, ``heading`` rad CCW from east, ``speed`` m/s, optional ``accel`` m/s² and
+``yaw_rate`` rad/s. Output: ``k`` states at a fixed step ``step_s`` ending at the newest
+state (fewer when the history is shorter), positions interpolated linearly and headings on
+the circle. Missing accel / yaw rate are derived by finite differences.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from service.geometry import wrap_angle
+
+MAX_SPEED_MPS = 60.0
+DEFAULT_MAX_GAP_S = 2.0
+FIELDS = ("t", "x", "y", "heading", "speed", "accel", "yaw_rate")
+
+
+class HistoryError(ValueError):
+    """A history that cannot be used. ``index`` and ``field`` locate the bad value."""
+
+    def __init__(self, index: int | None, field: str | None, message: str) -> None:
+        self.index = index
+        self.field = field
+        where = "history" if index is None else f"history[{index}]" + (f".{field}" if field else "")
+        super().__init__(f"{where}: {message}")
+        self.problem = message
+
+
+@dataclass(frozen=True)
+class ResampledHistory:
+    """States on the model grid, oldest first; every array has shape (n,), 1 ≤ n ≤ k.
+
+    ``t`` seconds (absolute, as given), ``x``/``y`` metres in the input frame, ``heading``
+    rad, ``speed`` m/s, ``accel`` m/s², ``yaw_rate`` rad/s.
+    """
+
+    t: npt.NDArray[np.float64]
+    x: npt.NDArray[np.float64]
+    y: npt.NDArray[np.float64]
+    heading: npt.NDArray[np.float64]
+    speed: npt.NDArray[np.float64]
+    accel: npt.NDArray[np.float64]
+    yaw_rate: npt.NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    @property
+    def newest_pose(self) -> tuple[float, float, float]:
+        """(x_m, y_m, heading_rad) of the newest state."""
+        return float(self.x[-1]), float(self.y[-1]), float(self.heading[-1])
+
+    @property
+    def state_vector(self) -> npt.NDArray[np.float32]:
+        """The model's state input (3,): speed m/s, accel m/s², yaw_rate rad/s of the newest state."""
+        return np.array([self.speed[-1], self.accel[-1], self.yaw_rate[-1]], dtype=np.float32)
+
+    def as_array(self) -> npt.NDArray[np.float64]:
+        """(n, 7): t, x, y, heading, speed, accel, yaw_rate."""
+        return np.stack([self.t, self.x, self.y, self.heading, self.speed, self.accel, self.yaw_rate], axis=1)
+
+
+def validate_arrays(
+    t: npt.ArrayLike,
+    x: npt.ArrayLike,
+    y: npt.ArrayLike,
+    heading: npt.ArrayLike,
+    speed: npt.ArrayLike,
+    accel: npt.ArrayLike | None = None,
+    yaw_rate: npt.ArrayLike | None = None,
+    *,
+    max_gap_s: float = DEFAULT_MAX_GAP_S,
+) -> None:
+    """Refuse unusable histories with a :class:`HistoryError` naming the index, field and value.
+
+    ``accel`` / ``yaw_rate`` may contain NaN (meaning: not given, derive it).
+    """
+    cols = {"t": t, "x": x, "y": y, "heading": heading, "speed": speed}
+    arrs = {k: np.asarray(v, dtype=np.float64) for k, v in cols.items()}
+    n = arrs["t"].shape[0] if arrs["t"].ndim == 1 else -1
+    if n <= 0:
+        raise HistoryError(None, None, "is empty: at least one state is needed")
+    for k, a in arrs.items():
+        if a.shape != (n,):
+            raise HistoryError(None, k, f"has shape {a.shape}, expected ({n},)")
+    optional = {"accel": accel, "yaw_rate": yaw_rate}
+    for k, v in optional.items():
+        if v is not None:
+            a = np.asarray(v, dtype=np.float64)
+            if a.shape != (n,):
+                raise HistoryError(None, k, f"has shape {a.shape}, expected ({n},)")
+            arrs[k] = a
+    for k in FIELDS:
+        if k not in arrs:
+            continue
+        a = arrs[k]
+        bad = np.isinf(a) if k in optional else ~np.isfinite(a)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise HistoryError(i, k, f"{float(a[i])!r} is not a finite number")
+    s = arrs["speed"]
+    bad_s = (s < 0.0) | (s > MAX_SPEED_MPS)
+    if bad_s.any():
+        i = int(np.argmax(bad_s))
+        raise HistoryError(i, "speed", f"{float(s[i])!r} m/s is outside [0, {MAX_SPEED_MPS:g}] m/s")
+    tt = arrs["t"]
+    if n > 1:
+        dt = np.diff(tt)
+        nonpos = dt <= 0.0
+        if nonpos.any():
+            i = int(np.argmax(nonpos)) + 1
+            raise HistoryError(
+                i, "t", f"{float(tt[i])!r} s is not after the previous state's t = {float(tt[i - 1])!r} s (times must strictly increase)"
+            )
+        wide = dt > max_gap_s
+        if wide.any():
+            i = int(np.argmax(wide)) + 1
+            raise HistoryError(
+                i, "t", f"gap of {dt[i - 1]:.3f} s after t = {float(tt[i - 1])!r} s exceeds the {max_gap_s:g} s limit"
+            )
+
+
+def _derive(values: npt.NDArray[np.float64], t: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    if values.shape[0] < 2:
+        return np.zeros_like(values)
+    return np.asarray(np.gradient(values, t), dtype=np.float64)
+
+
+def resample(
+    t: npt.ArrayLike,
+    x: npt.ArrayLike,
+    y: npt.ArrayLike,
+    heading: npt.ArrayLike,
+    speed: npt.ArrayLike,
+    accel: npt.ArrayLike | None = None,
+    yaw_rate: npt.ArrayLike | None = None,
+    *,
+    steps: int = 6,
+    step_s: float = 0.5,
+    max_gap_s: float = DEFAULT_MAX_GAP_S,
+) -> ResampledHistory:
+    """Validate, then resample onto ``t_newest − K·step_s`` for K = steps−1 … 0 (only K within the history).
+
+    NaN in ``accel`` / ``yaw_rate`` (or ``None``) is filled by finite differences of speed /
+    unwrapped heading over the raw states.
+    """
+    if steps < 1 or not (step_s > 0 and math.isfinite(step_s)):
+        raise ValueError(f"steps={steps!r} and step_s={step_s!r} must be ≥ 1 and > 0")
+    validate_arrays(t, x, y, heading, speed, accel, yaw_rate, max_gap_s=max_gap_s)
+    tt = np.asarray(t, dtype=np.float64)
+    xx = np.asarray(x, dtype=np.float64)
+    yy = np.asarray(y, dtype=np.float64)
+    hh = np.unwrap(np.asarray(heading, dtype=np.float64))
+    ss = np.asarray(speed, dtype=np.float64)
+    n = tt.shape[0]
+    aa = np.full(n, np.nan) if accel is None else np.asarray(accel, dtype=np.float64).copy()
+    ww = np.full(n, np.nan) if yaw_rate is None else np.asarray(yaw_rate, dtype=np.float64).copy()
+    if np.isnan(aa).any():
+        d = _derive(ss, tt)
+        aa = np.where(np.isnan(aa), d, aa)
+    if np.isnan(ww).any():
+        d = _derive(hh, tt)
+        ww = np.where(np.isnan(ww), d, ww)
+    # Grid points inside [t_first, t_newest], tolerance 1 ms so 10 Hz input hits a 0.5 s grid exactly.
+    span = tt[-1] - tt[0]
+    k_avail = min(steps - 1, int(math.floor(span / step_s + 1e-3)))
+    grid = tt[-1] - step_s * np.arange(k_avail, -1, -1, dtype=np.float64)
+    grid[0] = max(grid[0], tt[0])
+    interp = lambda v: np.interp(grid, tt, v)  # noqa: E731
+    heading_grid = wrap_angle(interp(hh))
+    return ResampledHistory(
+        t=grid,
+        x=interp(xx),
+        y=interp(yy),
+        heading=np.atleast_1d(np.asarray(heading_grid, dtype=np.float64)),
+        speed=interp(ss),
+        accel=interp(aa),
+        yaw_rate=interp(ww),
+    )
+
+
+def resample_states(states: Sequence[dict[str, float | None]], **kwargs: float | int) -> ResampledHistory:
+    """Convenience: resample a list of dicts with keys of :data:`FIELDS` (accel/yaw_rate optional)."""
+    if not states:
+        raise HistoryError(None, None, "is empty: at least one state is needed")
+    cols: dict[str, list[float]] = {k: [] for k in FIELDS}
+    for i, s in enumerate(states):
+        for k in FIELDS:
+            v = s.get(k)
+            if v is None:
+                if k in ("accel", "yaw_rate"):
+                    cols[k].append(float("nan"))
+                    continue
+                raise HistoryError(i, k, "is missing")
+            cols[k].append(float(v))
+    return resample(
+        cols["t"], cols["x"], cols["y"], cols["heading"], cols["speed"], cols["accel"], cols["yaw_rate"], **kwargs  # type: ignore[arg-type]
+    )

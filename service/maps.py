@@ -1,0 +1,390 @@
+"""Site maps: load and validate ``maps/<site_id>.geojson`` into a :class:`SiteMap`.
+
+Contract (DESIGN.md §4): a GeoJSON FeatureCollection (lon/lat, RFC 7946) with a foreign
+member ``site`` = {id, name, origin {lon, lat}, drive_side}; features of class
+``drivable`` or ``non_drivable`` with Polygon / MultiPolygon geometry. Drivable ground is
+the union of ``drivable`` features minus the union of ``non_drivable`` ones; everything
+else is non-drivable.
+
+A :class:`SiteMap` holds that geometry in the site frame (metres, +x east, +y north), a
+pre-rendered drivable bitmap for fast cropping (``bitmap_pixel_size_m``, default 0.5 m:
+4 MB per km², one uint8 per pixel), tiles of the geometry for drawing windows finer than
+the bitmap, bounds and drive side.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import shapely
+from shapely.geometry import MultiPolygon, Polygon, box
+from shapely.geometry.base import BaseGeometry
+from shapely.strtree import STRtree
+from shapely.validation import explain_validity
+
+from service.geometry import SiteProjection
+
+log = logging.getLogger(__name__)
+
+DEFAULT_BITMAP_PIXEL_SIZE_M = 0.5
+TILE_SIZE_M = 50.0
+SITE_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+DriveSide = Literal["right", "left"]
+
+
+@dataclass(frozen=True)
+class Bitmap:
+    """A north-up raster of the drivable area: ``mask[row, col]`` is 255 where drivable.
+
+    Pixel (row, col) covers x ∈ [x0 + col·p, x0 + (col+1)·p), y ∈ (y_top − (row+1)·p, y_top − row·p].
+    """
+
+    mask: npt.NDArray[np.uint8]
+    x0_m: float
+    y_top_m: float
+    pixel_size_m: float
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.mask.nbytes)
+
+    def site_to_pixel(self) -> npt.NDArray[np.float64]:
+        """3x3: site frame (m) → continuous bitmap coordinates (col, row)."""
+        s = 1.0 / self.pixel_size_m
+        return np.array([[s, 0.0, -self.x0_m * s], [0.0, -s, self.y_top_m * s], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class SiteMap:
+    """One loaded site, site frame throughout."""
+
+    site_id: str
+    name: str
+    origin_lon_deg: float
+    origin_lat_deg: float
+    drive_side: DriveSide
+    projection: SiteProjection
+    drivable: BaseGeometry
+    bounds_m: tuple[float, float, float, float]  # min_x, min_y, max_x, max_y of the drivable area
+    bitmap: Bitmap
+    source: str = ""
+    warnings: list[str] = field(default_factory=list)
+    _tiles: list[BaseGeometry] = field(default_factory=list, repr=False)
+    _tile_tree: STRtree | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        shapely.prepare(self.drivable)
+        if not self._tiles:
+            self._tiles = _make_tiles(self.drivable, TILE_SIZE_M)
+            self._tile_tree = STRtree(self._tiles) if self._tiles else None
+
+    def tiles_in(self, window: BaseGeometry) -> list[BaseGeometry]:
+        """Pieces of the drivable geometry (≤ ``TILE_SIZE_M`` square each) that touch ``window``."""
+        if self._tile_tree is None:
+            return []
+        idx = self._tile_tree.query(window)
+        return [self._tiles[i] for i in sorted(int(i) for i in idx)]
+
+    def contains_xy(self, x_m: npt.ArrayLike, y_m: npt.ArrayLike) -> npt.NDArray[np.bool_]:
+        """Whether site-frame points are on drivable ground (boundary counts as drivable)."""
+        return np.asarray(shapely.intersects_xy(self.drivable, x_m, y_m), dtype=bool)
+
+    def in_bounds(self, x_m: float, y_m: float, margin_m: float = 0.0) -> bool:
+        """Whether a point lies inside the site's bounding box grown by ``margin_m``."""
+        x0, y0, x1, y1 = self.bounds_m
+        return (x0 - margin_m) <= x_m <= (x1 + margin_m) and (y0 - margin_m) <= y_m <= (y1 + margin_m)
+
+    def summary(self) -> dict[str, Any]:
+        """What ``GET /v1/sites`` shows."""
+        return {
+            "id": self.site_id,
+            "name": self.name,
+            "origin": {"lon": self.origin_lon_deg, "lat": self.origin_lat_deg},
+            "drive_side": self.drive_side,
+            "bounds_m": list(self.bounds_m),
+            "drivable_area_m2": float(self.drivable.area),
+        }
+
+
+def _make_tiles(geom: BaseGeometry, tile_m: float) -> list[BaseGeometry]:
+    if geom.is_empty:
+        return []
+    x0, y0, x1, y1 = geom.bounds
+    tiles: list[BaseGeometry] = []
+    nx = max(1, math.ceil((x1 - x0) / tile_m))
+    ny = max(1, math.ceil((y1 - y0) / tile_m))
+    for i in range(nx):
+        for j in range(ny):
+            piece = shapely.clip_by_rect(geom, x0 + i * tile_m, y0 + j * tile_m, x0 + (i + 1) * tile_m, y0 + (j + 1) * tile_m)
+            if not piece.is_empty and piece.area > 0:
+                tiles.append(piece)
+    return tiles
+
+
+def polygon_rings(geom: BaseGeometry) -> list[npt.NDArray[np.float64]]:
+    """All exterior and interior rings (each (n, 2), site frame) of a (Multi)Polygon or collection."""
+    rings: list[npt.NDArray[np.float64]] = []
+    for poly in iter_polygons(geom):
+        rings.append(np.asarray(poly.exterior.coords, dtype=np.float64))
+        rings.extend(np.asarray(r.coords, dtype=np.float64) for r in poly.interiors)
+    return rings
+
+
+def iter_polygons(geom: BaseGeometry) -> list[Polygon]:
+    """The polygons inside any geometry (other parts ignored)."""
+    if isinstance(geom, Polygon):
+        return [] if geom.is_empty else [geom]
+    if hasattr(geom, "geoms"):
+        out: list[Polygon] = []
+        for g in geom.geoms:
+            out.extend(iter_polygons(g))
+        return out
+    return []
+
+
+def fill_geometry(
+    mask: npt.NDArray[np.uint8], geom: BaseGeometry, pixel_from_site: npt.NDArray[np.float64], value: int = 255
+) -> None:
+    """Draw a polygonal geometry into ``mask`` in place; ``pixel_from_site`` is 3x3 to continuous (u, v).
+
+    One ``cv2.fillPoly`` call per polygon (exterior + holes, even-odd), so overlapping
+    polygons never punch holes in each other. Sub-pixel precision via 8 fractional bits.
+    """
+    shift = 8
+    scale = float(1 << shift)
+    for poly in iter_polygons(geom):
+        rings = [np.asarray(poly.exterior.coords, dtype=np.float64)]
+        rings.extend(np.asarray(r.coords, dtype=np.float64) for r in poly.interiors)
+        pts = []
+        for ring in rings:
+            uv = ring @ pixel_from_site[:2, :2].T + pixel_from_site[:2, 2]
+            # cv2 treats integer coordinates as pixel centres; continuous pixel (c, r) covers [c, c+1).
+            pts.append(np.round((uv - 0.5) * scale).astype(np.int32).reshape(-1, 1, 2))
+        cv2.fillPoly(mask, pts, color=value, lineType=cv2.LINE_8, shift=shift)
+
+
+def render_bitmap(geom: BaseGeometry, pixel_size_m: float, margin_m: float = 0.0) -> Bitmap:
+    """Pre-render ``geom`` (site frame) into a north-up drivable bitmap."""
+    if not (math.isfinite(pixel_size_m) and pixel_size_m > 0):
+        raise ValueError(f"bitmap pixel_size_m {pixel_size_m!r} must be a positive number")
+    x0, y0, x1, y1 = geom.bounds
+    x0 -= margin_m
+    y0 -= margin_m
+    x1 += margin_m
+    y1 += margin_m
+    w = max(1, math.ceil((x1 - x0) / pixel_size_m))
+    h = max(1, math.ceil((y1 - y0) / pixel_size_m))
+    if w * h > 2_000_000_000:
+        raise ValueError(f"site of {x1 - x0:.0f} x {y1 - y0:.0f} m is too large for a {pixel_size_m} m bitmap")
+    bm = Bitmap(mask=np.zeros((h, w), dtype=np.uint8), x0_m=x0, y_top_m=y1, pixel_size_m=pixel_size_m)
+    fill_geometry(bm.mask, geom, bm.site_to_pixel())
+    return bm
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+class MapError(ValueError):
+    """A map file that breaks the contract. The message names the file, the feature and the problem."""
+
+
+def _err(source: str, where: str, problem: str) -> MapError:
+    return MapError(f"{source}: {where}: {problem}")
+
+
+def _check_position(source: str, where: str, pos: Any) -> tuple[float, float]:
+    if not isinstance(pos, (list, tuple)) or len(pos) < 2:
+        raise _err(source, where, f"position {pos!r} is not [lon, lat]")
+    lon, lat = pos[0], pos[1]
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (lon, lat)):
+        raise _err(source, where, f"position {pos!r} has non-numeric coordinates")
+    lon_f, lat_f = float(lon), float(lat)
+    if not (math.isfinite(lon_f) and -180.0 <= lon_f <= 180.0):
+        raise _err(source, where, f"longitude {lon!r} is outside [-180, 180]")
+    if not (math.isfinite(lat_f) and -90.0 <= lat_f <= 90.0):
+        raise _err(source, where, f"latitude {lat!r} is outside [-90, 90]")
+    return lon_f, lat_f
+
+
+def _ring_to_site(source: str, where: str, ring: Any, proj: SiteProjection) -> npt.NDArray[np.float64]:
+    if not isinstance(ring, list) or len(ring) < 4:
+        raise _err(source, where, f"a linear ring needs at least 4 positions, got {len(ring) if isinstance(ring, list) else ring!r}")
+    pts = np.array([_check_position(source, f"{where}[{i}]", p) for i, p in enumerate(ring)], dtype=np.float64)
+    if not np.array_equal(pts[0], pts[-1]):
+        raise _err(source, where, f"ring is not closed: first {pts[0].tolist()} != last {pts[-1].tolist()}")
+    x, y = proj.to_site(pts[:, 0], pts[:, 1])
+    return np.stack([x, y], axis=1)
+
+
+def _polygon_from_coords(source: str, where: str, coords: Any, proj: SiteProjection) -> Polygon:
+    if not isinstance(coords, list) or not coords:
+        raise _err(source, where, "Polygon needs a non-empty list of rings")
+    rings = [_ring_to_site(source, f"{where}.coordinates[{i}]", r, proj) for i, r in enumerate(coords)]
+    return Polygon(rings[0], rings[1:])
+
+
+def _feature_geometry(
+    source: str, index: int, feat: Any, proj: SiteProjection, repair: bool, warnings: list[str]
+) -> tuple[str, BaseGeometry]:
+    where = f"features[{index}]"
+    if not isinstance(feat, dict) or feat.get("type") != "Feature":
+        raise _err(source, where, f"type must be 'Feature', got {feat.get('type') if isinstance(feat, dict) else feat!r}")
+    props = feat.get("properties") or {}
+    cls = props.get("class") if isinstance(props, dict) else None
+    if cls not in ("drivable", "non_drivable"):
+        raise _err(source, where, f"properties.class {cls!r} is not 'drivable' or 'non_drivable'")
+    geom = feat.get("geometry")
+    if not isinstance(geom, dict):
+        raise _err(source, where, "geometry is missing")
+    gtype = geom.get("type")
+    coords = geom.get("coordinates")
+    if gtype == "Polygon":
+        shape: BaseGeometry = _polygon_from_coords(source, f"{where}.geometry", coords, proj)
+    elif gtype == "MultiPolygon":
+        if not isinstance(coords, list) or not coords:
+            raise _err(source, f"{where}.geometry", "MultiPolygon needs a non-empty list of polygons")
+        shape = MultiPolygon(
+            [_polygon_from_coords(source, f"{where}.geometry.coordinates[{i}]", c, proj) for i, c in enumerate(coords)]
+        )
+    else:
+        raise _err(source, f"{where}.geometry", f"type {gtype!r} is not Polygon or MultiPolygon")
+    if not shape.is_valid:
+        why = explain_validity(shape)
+        if not repair:
+            raise _err(source, where, f"invalid {gtype} ({why})")
+        fixed = shapely.make_valid(shape)
+        polys = iter_polygons(fixed)
+        fixed_poly = MultiPolygon(polys) if polys else Polygon()
+        if fixed_poly.is_empty or fixed_poly.area <= 0:
+            raise _err(source, where, f"invalid {gtype} ({why}) cannot be repaired into an area")
+        msg = (
+            f"{source}: {where}: repaired invalid {gtype} ({why}); area {shape.buffer(0).area:.1f} m² "
+            f"-> {fixed_poly.area:.1f} m²"
+        )
+        log.warning(msg)
+        warnings.append(msg)
+        shape = fixed_poly
+    if shape.is_empty or shape.area <= 0:
+        raise _err(source, where, f"{gtype} encloses no area")
+    return str(cls), shape
+
+
+def parse_site_map(
+    doc: Any,
+    source: str = "<map>",
+    *,
+    bitmap_pixel_size_m: float = DEFAULT_BITMAP_PIXEL_SIZE_M,
+    repair: bool = True,
+) -> SiteMap:
+    """Validate a parsed GeoJSON document and build the :class:`SiteMap`. Raises :class:`MapError`."""
+    if not isinstance(doc, dict):
+        raise _err(source, "document", f"top level must be a JSON object, got {type(doc).__name__}")
+    if doc.get("type") != "FeatureCollection":
+        raise _err(source, "type", f"must be 'FeatureCollection', got {doc.get('type')!r}")
+    site = doc.get("site")
+    if not isinstance(site, dict):
+        raise _err(source, "site", "the foreign member 'site' {id, name, origin, drive_side} is missing")
+    site_id = site.get("id")
+    if not isinstance(site_id, str) or not SITE_ID_RE.match(site_id):
+        raise _err(source, "site.id", f"{site_id!r} is not a site id (letters, digits, '_', '.', '-'; ≤ 64)")
+    origin = site.get("origin")
+    if not isinstance(origin, dict) or "lon" not in origin or "lat" not in origin:
+        raise _err(source, "site.origin", f"must be {{'lon': …, 'lat': …}}, got {origin!r}")
+    lon0, lat0 = _check_position(source, "site.origin", [origin.get("lon"), origin.get("lat")])
+    drive_side = site.get("drive_side", "right")
+    if drive_side not in ("right", "left"):
+        raise _err(source, "site.drive_side", f"{drive_side!r} is not 'right' or 'left'")
+    name = site.get("name", site_id)
+    if not isinstance(name, str):
+        raise _err(source, "site.name", f"{name!r} is not a string")
+    features = doc.get("features")
+    if not isinstance(features, list):
+        raise _err(source, "features", "must be a list")
+    proj = SiteProjection(lon0, lat0)
+    warnings: list[str] = []
+    drivable: list[BaseGeometry] = []
+    blocked: list[BaseGeometry] = []
+    for i, feat in enumerate(features):
+        cls, shape = _feature_geometry(source, i, feat, proj, repair, warnings)
+        (drivable if cls == "drivable" else blocked).append(shape)
+    if not drivable:
+        raise _err(source, "features", "no 'drivable' feature: the drivable area is empty")
+    area = shapely.unary_union(drivable)
+    if blocked:
+        area = area.difference(shapely.unary_union(blocked))
+    polys = iter_polygons(area)
+    area = MultiPolygon(polys) if len(polys) != 1 else polys[0]
+    if area.is_empty or area.area <= 1.0:
+        raise _err(source, "features", "drivable area is empty after removing non_drivable features")
+    bm = render_bitmap(area, bitmap_pixel_size_m, margin_m=2.0 * bitmap_pixel_size_m)
+    bx0, by0, bx1, by1 = area.bounds
+    return SiteMap(
+        site_id=site_id,
+        name=name,
+        origin_lon_deg=lon0,
+        origin_lat_deg=lat0,
+        drive_side=drive_side,
+        projection=proj,
+        drivable=area,
+        bounds_m=(float(bx0), float(by0), float(bx1), float(by1)),
+        bitmap=bm,
+        source=source,
+        warnings=warnings,
+    )
+
+
+def load_site_map(path: str | Path, **kwargs: Any) -> SiteMap:
+    """Read and validate one ``.geojson`` map file (see :func:`parse_site_map`)."""
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise MapError(f"{p}: cannot read: {exc.strerror or exc}") from exc
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MapError(f"{p}: not valid JSON: {exc}") from exc
+    return parse_site_map(doc, str(p), **kwargs)
+
+
+def load_maps_dir(folder: str | Path, **kwargs: Any) -> dict[str, SiteMap]:
+    """Load every ``*.geojson`` in ``folder`` (sorted). Duplicate site ids and an empty folder are errors."""
+    d = Path(folder)
+    if not d.is_dir():
+        raise MapError(f"{d}: maps folder does not exist")
+    files = sorted(d.glob("*.geojson"))
+    if not files:
+        raise MapError(f"{d}: no *.geojson map files")
+    sites: dict[str, SiteMap] = {}
+    for f in files:
+        sm = load_site_map(f, **kwargs)
+        if sm.site_id in sites:
+            raise MapError(f"{f}: site.id: duplicate site id {sm.site_id!r}, also in {sites[sm.site_id].source}")
+        sites[sm.site_id] = sm
+    return sites
+
+
+def window_polygon(corners_site_m: npt.NDArray[np.float64]) -> Polygon:
+    """A polygon from four site-frame corners (helper for clipping raster windows)."""
+    return Polygon(corners_site_m)
+
+
+__all__ = [
+    "Bitmap",
+    "MapError",
+    "SiteMap",
+    "box",
+    "fill_geometry",
+    "load_maps_dir",
+    "load_site_map",
+    "parse_site_map",
+    "polygon_rings",
+    "render_bitmap",
+]

@@ -1,0 +1,97 @@
+import math
+
+import numpy as np
+import pytest
+
+from service.history import HistoryError, resample, resample_states
+
+
+def _line(n: int = 31, dt: float = 0.1, v: float = 5.0, heading: float = 0.0):  # type: ignore[no-untyped-def]
+    t = np.arange(n) * dt + 100.0
+    d = (t - t[0]) * v
+    return t, d * math.cos(heading), d * math.sin(heading), np.full(n, heading), np.full(n, v)
+
+
+def test_resample_10hz_to_2hz_grid_ends_at_newest() -> None:
+    t, x, y, h, s = _line()
+    r = resample(t, x, y, h, s, steps=6, step_s=0.5)
+    assert len(r) == 6
+    np.testing.assert_allclose(r.t, 103.0 - 0.5 * np.arange(5, -1, -1))
+    np.testing.assert_allclose(r.x, 5.0 * (r.t - 100.0), atol=1e-9)
+    # accel / yaw rate derived: constant speed and heading → zeros
+    np.testing.assert_allclose(r.accel, 0.0, atol=1e-9)
+    np.testing.assert_allclose(r.yaw_rate, 0.0, atol=1e-9)
+
+
+def test_irregular_rate_interpolates_linearly() -> None:
+    t = np.array([0.0, 0.3, 1.1, 1.7, 2.6])
+    x = 2.0 * t
+    r = resample(t, x, np.zeros(5), np.zeros(5), np.full(5, 2.0), steps=6, step_s=0.5)
+    np.testing.assert_allclose(r.t, [0.1, 0.6, 1.1, 1.6, 2.1, 2.6])
+    np.testing.assert_allclose(r.x, 2.0 * r.t)
+
+
+def test_short_history_gives_fewer_states() -> None:
+    t, x, y, h, s = _line(n=8)  # 0.7 s
+    r = resample(t, x, y, h, s, steps=6, step_s=0.5)
+    assert len(r) == 2
+    one = resample(t[:1], x[:1], y[:1], h[:1], s[:1])
+    assert len(one) == 1 and one.accel[0] == 0.0 and one.yaw_rate[0] == 0.0
+
+
+def test_heading_interpolates_on_the_circle() -> None:
+    t = np.array([0.0, 1.0])
+    h = np.array([math.pi - 0.1, -math.pi + 0.1])  # crossing ±pi
+    r = resample(t, [0, 1], [0, 0], h, [1, 1], steps=3, step_s=0.5)
+    assert abs(abs(r.heading[1]) - math.pi) < 1e-9  # midpoint is pi, not 0
+    assert r.yaw_rate[-1] == pytest.approx(0.2)
+
+
+def test_given_accel_and_yaw_rate_are_used_and_partial_derived() -> None:
+    t, x, y, h, s = _line(n=11)
+    acc = np.full(11, 0.7)
+    acc[3] = np.nan
+    r = resample(t, x, y, h, s, accel=acc, yaw_rate=np.full(11, 0.05), steps=3, step_s=0.5)
+    np.testing.assert_allclose(r.accel, 0.7)
+    np.testing.assert_allclose(r.yaw_rate, 0.05)
+    np.testing.assert_allclose(r.state_vector, [5.0, 0.7, 0.05], rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "field,index,value,match",
+    [
+        ("x", 3, float("nan"), r"history\[3\].x: nan is not a finite number"),
+        ("y", 2, float("inf"), r"history\[2\].y: inf is not a finite number"),
+        ("speed", 4, -1.0, r"history\[4\].speed: -1.0 m/s is outside \[0, 60\] m/s"),
+        ("speed", 1, 61.0, r"history\[1\].speed: 61.0 m/s is outside"),
+        ("t", 5, 100.3, r"history\[5\].t: 100.3 s is not after the previous state's t = 100.4"),
+        ("accel", 0, float("inf"), r"history\[0\].accel: inf is not a finite number"),
+    ],
+)
+def test_refusals_name_index_and_value(field: str, index: int, value: float, match: str) -> None:
+    t, x, y, h, s = _line(n=10)
+    cols = {"t": t, "x": x, "y": y, "heading": h, "speed": s, "accel": np.zeros(10), "yaw_rate": np.zeros(10)}
+    cols[field] = cols[field].copy()
+    cols[field][index] = value
+    with pytest.raises(HistoryError, match=match) as ei:
+        resample(**cols)  # type: ignore[arg-type]
+    assert ei.value.index == index and ei.value.field == field
+
+
+def test_duplicate_time_gap_and_empty() -> None:
+    t, x, y, h, s = _line(n=5)
+    t2 = t.copy()
+    t2[2] = t2[1]
+    with pytest.raises(HistoryError, match=r"history\[2\].t: .* not after"):
+        resample(t2, x, y, h, s)
+    t3 = t.copy()
+    t3[3:] += 2.5
+    with pytest.raises(HistoryError, match=r"history\[3\].t: gap of 2.600 s .* exceeds the 2 s limit"):
+        resample(t3, x, y, h, s)
+    assert len(resample(t3, x, y, h, s, max_gap_s=3.0)) >= 1  # configurable limit
+    with pytest.raises(HistoryError, match="history: is empty"):
+        resample([], [], [], [], [])
+    with pytest.raises(HistoryError, match="history: is empty"):
+        resample_states([])
+    with pytest.raises(HistoryError, match=r"history\[0\].speed: is missing"):
+        resample_states([{"t": 0.0, "x": 0.0, "y": 0.0, "heading": 0.0}])
