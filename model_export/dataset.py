@@ -1,0 +1,340 @@
+"""Samples from tracks: extraction, the by-site split, pre-rendered rasters, the manifest.
+
+Tracks (DESIGN.md §4) — one row per state: ``site_id, track_id, t, x, y, heading, speed,
+accel, yaw_rate, length, width, vehicle_type`` in the site frame — plus the sites' GeoJSON
+maps become samples in the format of :mod:`model_export.samples`:
+
+* a sample every ``stride_s`` along a track where a full future exists;
+* the history is the raw states of the last ``(k−1)·step`` seconds, resampled by
+  :func:`service.history.resample` — the function the service runs on a request — so a
+  vehicle that just appeared has a shorter history, as in serving;
+* the future is ``H`` positions at ``t + step·(1..H)`` (linear interpolation of the logged
+  positions), in the agent frame of the newest resampled pose;
+* rasters are drawn by :func:`service.raster.rasterize` from maps loaded by
+  :func:`service.maps.load_site_map`, the service's own loader.
+
+The split is by site (70 / 15 / 15 of the sites, deterministic by seed): validation and test
+sites are never seen in training.
+
+CLI (a mine's own logs enter here)::
+
+    python -m model_export.dataset --tracks logs.csv --maps maps/ --out data/mine/samples [--preset cpu96]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from model_export.samples import MANOEUVRES, SPLITS, VEHICLE_TYPES
+from service.geometry import site_to_agent
+from service.history import HistoryError, resample
+from service.maps import SiteMap, load_maps_dir
+from service.raster import DEFAULT_PRESET, RasterSpec, get_preset, rasterize
+
+HORIZON_STEPS = 12
+STEP_S = 0.5
+HISTORY_STEPS = 6
+STOP_SPEED_MPS = 0.5
+
+
+@dataclass
+class ExtractConfig:
+    """How samples are cut from tracks. Times in seconds."""
+
+    history_steps: int = HISTORY_STEPS
+    step_s: float = STEP_S
+    horizon_steps: int = HORIZON_STEPS
+    stride_s: float = 1.0
+    max_gap_s: float = 2.0
+    #: Samples whose track is this old or older get a full history; younger ones a short one.
+    min_history_states: int = 1
+
+
+@dataclass
+class RawSamples:
+    """Extracted samples before rendering (arrays as in :mod:`model_export.samples`, plus ``site_id``)."""
+
+    arrays: dict[str, npt.NDArray[Any]]
+    site_ids: list[str]  # per-sample site id, parallel to the arrays
+    skipped: Counter[str] = field(default_factory=Counter)
+
+    def __len__(self) -> int:
+        return int(self.arrays["state"].shape[0])
+
+    def subset(self, idx: npt.NDArray[np.int64]) -> "RawSamples":
+        return RawSamples({k: v[idx] for k, v in self.arrays.items()}, [self.site_ids[i] for i in idx], self.skipped)
+
+
+def classify_manoeuvre(future_agent_m: npt.NDArray[np.float64], speeds_mps: npt.NDArray[np.float64]) -> str:
+    """Label a future (H, 2, agent frame) with one of :data:`model_export.samples.MANOEUVRES`.
+
+    ``stop``: the vehicle is below 0.5 m/s at some future step or moves < 2 m in total.
+    Otherwise the heading change between the start (+x) and the direction of the last two
+    future points decides: > 135° ``u_turn``, > 25° ``left`` (+y) / ``right``, else ``straight``.
+    """
+    dist = float(np.hypot(*future_agent_m[-1]))
+    if dist < 2.0 or (speeds_mps.size and float(np.min(speeds_mps)) < STOP_SPEED_MPS):
+        return "stop"
+    d = future_agent_m[-1] - future_agent_m[-3]
+    if float(np.hypot(*d)) < 0.5:
+        d = future_agent_m[-1]
+    ang = math.degrees(math.atan2(float(d[1]), float(d[0])))
+    if abs(ang) > 135.0:
+        return "u_turn"
+    if ang > 25.0:
+        return "left"
+    if ang < -25.0:
+        return "right"
+    return "straight"
+
+
+def _track_groups(cols: dict[str, npt.NDArray[Any]]) -> list[npt.NDArray[np.int64]]:
+    site = np.asarray(cols["site_id"]).astype(str)
+    track = np.asarray(cols["track_id"])
+    t = np.asarray(cols["t"], dtype=np.float64)
+    order = np.lexsort((t, track, site))
+    s_sorted, k_sorted = site[order], track[order]
+    change = np.ones(order.shape[0], dtype=bool)
+    change[1:] = (s_sorted[1:] != s_sorted[:-1]) | (k_sorted[1:] != k_sorted[:-1])
+    starts = np.flatnonzero(change)
+    ends = np.append(starts[1:], order.shape[0])
+    return [order[a:b] for a, b in zip(starts, ends)]
+
+
+def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None = None) -> RawSamples:
+    """Cut samples from tracks columns (site frame). Rows need not be sorted."""
+    cfg = cfg or ExtractConfig()
+    k, h_steps, step = cfg.history_steps, cfg.horizon_steps, cfg.step_s
+    hist_span = (k - 1) * step
+    out: dict[str, list[Any]] = {key: [] for key in (
+        "state", "history", "history_len", "pose", "future", "future_site", "track_id", "t", "vehicle",
+        "length_m", "width_m", "manoeuvre")}
+    site_ids: list[str] = []
+    skipped: Counter[str] = Counter()
+    vt_index = {v: i for i, v in enumerate(VEHICLE_TYPES)}
+    nan = float("nan")
+    for idx in _track_groups(cols):
+        t = np.asarray(cols["t"], dtype=np.float64)[idx]
+        x = np.asarray(cols["x"], dtype=np.float64)[idx]
+        y = np.asarray(cols["y"], dtype=np.float64)[idx]
+        hd = np.asarray(cols["heading"], dtype=np.float64)[idx]
+        sp = np.asarray(cols["speed"], dtype=np.float64)[idx]
+        ac = np.asarray(cols["accel"], dtype=np.float64)[idx] if "accel" in cols else np.full(idx.shape, nan)
+        yr = np.asarray(cols["yaw_rate"], dtype=np.float64)[idx] if "yaw_rate" in cols else np.full(idx.shape, nan)
+        vtype = str(np.asarray(cols["vehicle_type"])[idx[0]])
+        if vtype not in vt_index:
+            skipped["unknown_vehicle_type"] += 1
+            continue
+        length, width = float(cols["length"][idx[0]]), float(cols["width"][idx[0]])
+        site_id = str(np.asarray(cols["site_id"])[idx[0]])
+        track_id = int(np.asarray(cols["track_id"])[idx[0]])
+        t_end = t[-1] - h_steps * step
+        # sample times on a stride grid from the track's first state
+        n_s = int(math.floor((t_end - t[0]) / cfg.stride_s + 1e-6)) + 1 if t_end >= t[0] else 0
+        for j in range(n_s):
+            ts = t[0] + j * cfg.stride_s
+            i_new = int(np.searchsorted(t, ts + 1e-6)) - 1  # newest logged state at or before ts
+            if i_new < 0:
+                continue
+            ts = t[i_new]
+            if ts > t_end + 1e-9:
+                break
+            i_old = int(np.searchsorted(t, ts - hist_span - 1e-6))
+            sl = slice(i_old, i_new + 1)
+            try:
+                rh = resample(t[sl], x[sl], y[sl], hd[sl], sp[sl], ac[sl], yr[sl], steps=k, step_s=step, max_gap_s=cfg.max_gap_s)
+            except HistoryError:
+                skipped["bad_history"] += 1
+                continue
+            if len(rh) < cfg.min_history_states:
+                continue
+            ft = ts + step * np.arange(1, h_steps + 1)
+            i_fut_end = int(np.searchsorted(t, ft[-1] - 1e-9)) + 1
+            if np.max(np.diff(t[i_new:i_fut_end]), initial=0.0) > cfg.max_gap_s:
+                skipped["future_gap"] += 1
+                continue
+            fx, fy = np.interp(ft, t, x), np.interp(ft, t, y)
+            fsp = np.interp(ft, t, sp)
+            pose = rh.newest_pose
+            fut_site = np.stack([fx, fy], axis=1)
+            fut_agent = site_to_agent(fut_site, pose[:2], pose[2])
+            hist = np.full((k, 7), np.nan, dtype=np.float32)
+            arr = rh.as_array()
+            arr[:, 0] -= arr[-1, 0]
+            hist[k - len(rh):] = arr
+            out["state"].append(rh.state_vector)
+            out["history"].append(hist)
+            out["history_len"].append(len(rh))
+            out["pose"].append(np.array(pose))
+            out["future"].append(fut_agent.astype(np.float32))
+            out["future_site"].append(fut_site)
+            out["track_id"].append(track_id)
+            out["t"].append(ts)
+            out["vehicle"].append(vt_index[vtype])
+            out["length_m"].append(length)
+            out["width_m"].append(width)
+            out["manoeuvre"].append(MANOEUVRES.index(classify_manoeuvre(fut_agent, fsp)))
+            site_ids.append(site_id)
+    dtypes = {"state": np.float32, "history": np.float32, "history_len": np.int16, "pose": np.float64,
+              "future": np.float32, "future_site": np.float64, "track_id": np.int32, "t": np.float64,
+              "vehicle": np.int8, "length_m": np.float32, "width_m": np.float32, "manoeuvre": np.int8}
+    shapes = {"state": (0, 3), "history": (0, k, 7), "pose": (0, 3), "future": (0, h_steps, 2), "future_site": (0, h_steps, 2)}
+    arrays: dict[str, npt.NDArray[Any]] = {}
+    for key, vals in out.items():
+        arrays[key] = np.asarray(vals, dtype=dtypes[key]) if vals else np.zeros(shapes.get(key, (0,)), dtype=dtypes[key])
+    return RawSamples(arrays, site_ids, skipped)
+
+
+def split_sites(site_ids: Sequence[str], seed: int, fractions: tuple[float, float, float] = (0.70, 0.15, 0.15)) -> dict[str, list[str]]:
+    """Assign whole sites to train / val / test, deterministic by ``seed``.
+
+    With ≥ 3 sites each split gets at least one; the shares follow ``fractions`` of the site count.
+    """
+    sites = sorted(set(site_ids))
+    rng = np.random.default_rng(seed)
+    order = [sites[i] for i in rng.permutation(len(sites))]
+    n = len(order)
+    if n < 3:
+        return {"train": order, "val": [], "test": []}
+    n_val = max(1, int(round(fractions[1] * n)))
+    n_test = max(1, int(round(fractions[2] * n)))
+    n_train = n - n_val - n_test
+    return {"train": sorted(order[:n_train]), "val": sorted(order[n_train:n_train + n_val]), "test": sorted(order[n_train + n_val:])}
+
+
+def content_hash(paths: Sequence[Path], extra: dict[str, Any] | None = None) -> str:
+    """sha256 over the bytes of ``paths`` (in the given order) and a JSON ``extra``."""
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    if extra:
+        h.update(json.dumps(extra, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def render_split(
+    raw: RawSamples, sites: dict[str, SiteMap], spec: RasterSpec, raster_path: Path, progress: bool = True
+) -> None:
+    """Rasterize every sample of ``raw`` into a raw uint8 memmap at ``raster_path`` (N, S, S, 3)."""
+    n = len(raw)
+    s = spec.size_px
+    if n == 0:
+        raster_path.write_bytes(b"")
+        return
+    mm = np.memmap(raster_path, dtype=np.uint8, mode="w+", shape=(n, s, s, 3))
+    it: Any = range(n)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc=f"rasterize {raster_path.stem}", unit="sample", mininterval=1.0)
+    a = raw.arrays
+    from service.history import ResampledHistory
+
+    for i in it:
+        hl = int(a["history_len"][i])
+        rows = a["history"][i, -hl:].astype(np.float64)
+        rh = ResampledHistory(*(rows[:, c].copy() for c in range(7)))
+        rasterize(sites[raw.site_ids[i]], rh, (float(a["length_m"][i]), float(a["width_m"][i])), spec, out=mm[i])
+    mm.flush()
+    del mm
+
+
+def build_samples(
+    cols: dict[str, npt.NDArray[Any]],
+    maps_dir: Path,
+    out_dir: Path,
+    *,
+    preset: str = DEFAULT_PRESET,
+    seed: int = 0,
+    cfg: ExtractConfig | None = None,
+    dataset_hash: str = "",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Extract, split by site, pre-render, and write ``out_dir/<preset>/``. Returns the meta dict."""
+    spec = get_preset(preset)
+    cfg = cfg or ExtractConfig(history_steps=spec.history_steps, step_s=spec.history_step_s)
+    sites = load_maps_dir(maps_dir)
+    raw = extract_samples(cols, cfg)
+    unknown = sorted(set(raw.site_ids) - set(sites))
+    if unknown:
+        raise ValueError(f"tracks name sites without a map in {maps_dir}: {unknown}")
+    splits = split_sites(list(sites), seed)
+    folder = out_dir / spec.name
+    folder.mkdir(parents=True, exist_ok=True)
+    site_arr = np.asarray(raw.site_ids)
+    counts: dict[str, Any] = {}
+    for split in SPLITS:
+        names = splits[split]
+        idx = np.flatnonzero(np.isin(site_arr, names)) if len(site_arr) else np.zeros(0, dtype=np.int64)
+        part = raw.subset(idx)
+        arrays = dict(part.arrays)
+        arrays["site"] = np.asarray([names.index(s) for s in part.site_ids], dtype=np.int16)
+        np.savez(str(folder / f"{split}.npz"), **arrays)  # type: ignore[arg-type]
+        render_split(part, sites, spec, folder / f"{split}_raster.u8", progress=progress)
+        counts[split] = summarise_counts(part)
+    meta = {
+        "format_version": 1,
+        "raster_spec": spec.model_dump(mode="json"),
+        "horizon_steps": cfg.horizon_steps,
+        "step_s": cfg.step_s,
+        "horizon_s": cfg.horizon_steps * cfg.step_s,
+        "stride_s": cfg.stride_s,
+        "seed": seed,
+        "sites": splits,
+        "vehicle_types": list(VEHICLE_TYPES),
+        "manoeuvres": list(MANOEUVRES),
+        "counts": counts,
+        "skipped": dict(raw.skipped),
+        "dataset_hash": dataset_hash,
+    }
+    (folder / "meta.json").write_text(json.dumps(meta, indent=2))
+    return meta
+
+
+def summarise_counts(raw: RawSamples) -> dict[str, Any]:
+    """Sample counts: total, per vehicle class, per manoeuvre, short histories."""
+    a = raw.arrays
+    return {
+        "samples": len(raw),
+        "per_vehicle": {v: int(np.sum(a["vehicle"] == i)) for i, v in enumerate(VEHICLE_TYPES)},
+        "per_manoeuvre": {m: int(np.sum(a["manoeuvre"] == i)) for i, m in enumerate(MANOEUVRES)},
+        "short_history": int(np.sum(a["history_len"] < a["history"].shape[1])) if len(raw) else 0,
+        "sites": len(set(raw.site_ids)),
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m model_export.dataset", description="Tracks + maps → pre-rendered samples.")
+    ap.add_argument("--tracks", required=True, help="tracks file (.csv or .parquet), site frame or lon/lat")
+    ap.add_argument("--maps", required=True, help="folder of site .geojson maps")
+    ap.add_argument("--out", required=True, help="output folder; samples go to OUT/<preset>/")
+    ap.add_argument("--preset", default=DEFAULT_PRESET)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stride-s", type=float, default=1.0, help="seconds between samples of a track")
+    args = ap.parse_args(argv)
+    from model_export.world.tracks_io import read_tracks
+
+    maps_dir = Path(args.maps)
+    sites = load_maps_dir(maps_dir)
+    cols = read_tracks(Path(args.tracks), projections={k: v.projection for k, v in sites.items()})
+    h = content_hash([Path(args.tracks), *sorted(maps_dir.glob("*.geojson"))])
+    meta = build_samples(cols, maps_dir, Path(args.out), preset=args.preset, seed=args.seed,
+                         cfg=ExtractConfig(stride_s=args.stride_s), dataset_hash=h)
+    print(json.dumps(meta["counts"], indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
