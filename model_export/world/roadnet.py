@@ -29,12 +29,19 @@ PAD_KINDS: frozenset[str] = frozenset({"load_pad", "dump_pad", "crusher", "road_
 
 @dataclass
 class Node:
-    """A graph node. ``radius_m`` is the clear radius around ``xy_m`` (junction mouth / pad size)."""
+    """A graph node. ``radius_m`` is the clear radius around ``xy_m`` (junction mouth / pad size).
+
+    For a ``roundabout`` node, ``radius_m`` is the outer radius of the drivable ring and
+    ``island_radius_m`` the radius of the non_drivable island at its centre (both metres);
+    edges still run to the centre, so a driver leaves the centreline at ``radius_m`` and goes
+    round the ring (between the two radii) to the exit edge. ``island_radius_m`` is 0 elsewhere.
+    """
 
     node_id: int
     xy_m: tuple[float, float]
     kind: NodeKind
     radius_m: float = 0.0
+    island_radius_m: float = 0.0
 
 
 @dataclass
