@@ -1,0 +1,144 @@
+"""``python -m model_export.generate``: build a synthetic open-pit dataset in the documented formats.
+
+Writes, under ``--out DIR``:
+
+* ``DIR/maps/<site_id>.geojson`` — each site in the map contract (DESIGN.md §4), and a PNG
+  of it under ``DIR/sites/``;
+* ``DIR/tracks.parquet`` (``.csv`` with ``--csv`` or without pyarrow) — the tracks format,
+  10 Hz, GNSS-like noise — exactly what a mine's own logs would look like;
+* ``DIR/samples/<preset>/`` — samples cut from those tracks *read back through the public
+  reader*, split by site, rasters pre-rendered (see :mod:`model_export.dataset`);
+* ``DIR/manifest.json`` — counts per split, per vehicle class, per manoeuvre, content hash;
+* ``DIR/report/`` — the generator's report (:mod:`model_export.world.report`) unless ``--no-report``.
+
+``--sites 30`` (default) gives order 50 000 samples; ``--small`` builds a tiny version in seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model_export.dataset import ExtractConfig, build_samples, content_hash
+from service.raster import DEFAULT_PRESET
+
+GENERATOR_VERSION = "1"
+
+
+def site_ids(n: int, seed: int) -> list[tuple[str, int]]:
+    """(site_id, site_seed) for ``n`` sites derived from ``seed``."""
+    ss = np.random.SeedSequence(seed)
+    seeds = [int(s.generate_state(1)[0]) for s in ss.spawn(n)]
+    return [(f"pit-{seed:03d}-{i:03d}", s) for i, s in enumerate(seeds)]
+
+
+def generate(
+    out: Path,
+    *,
+    n_sites: int = 30,
+    seed: int = 0,
+    duration_s: float = 300.0,
+    n_vehicles: int = 10,
+    preset: str = DEFAULT_PRESET,
+    csv: bool = False,
+    report: bool = True,
+    site_size_m: tuple[float, float] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Build the whole dataset; returns the manifest."""
+    from tqdm import tqdm
+
+    from model_export.world.driving import simulate_site
+    from model_export.world.sites import generate_site, render_site_png, write_site_geojson
+    from model_export.world.tracks_io import read_tracks, write_tracks
+
+    t_start = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    maps_dir = out / "maps"
+    maps_dir.mkdir(exist_ok=True)
+    png_dir = out / "sites"
+    png_dir.mkdir(exist_ok=True)
+    parts: list[dict[str, np.ndarray]] = []
+    sites = []
+    for sid, sseed in tqdm(site_ids(n_sites, seed), desc="sites + driving", unit="site", disable=not progress):
+        site = generate_site(sid, sseed, size_m=site_size_m) if site_size_m else generate_site(sid, sseed)
+        write_site_geojson(site, maps_dir / f"{sid}.geojson")
+        render_site_png(site, png_dir / f"{sid}.png")
+        cols = simulate_site(site, seed=sseed, duration_s=duration_s, n_vehicles=n_vehicles)
+        parts.append(cols)
+        sites.append(site)
+    keys = list(parts[0])
+    tracks = {k: np.concatenate([p[k] for p in parts]) for k in keys}
+    tracks_path = out / ("tracks.csv" if csv else "tracks.parquet")
+    if not csv:
+        try:
+            import pyarrow  # noqa: F401
+        except ImportError:
+            tracks_path = out / "tracks.csv"
+    write_tracks(tracks, tracks_path)
+    t_sim = time.perf_counter() - t_start
+    # Read back through the public reader, exactly as a mine's own logs would enter training.
+    from service.maps import load_maps_dir
+
+    loaded = load_maps_dir(maps_dir)
+    cols_read = read_tracks(tracks_path, projections={k: v.projection for k, v in loaded.items()})
+    map_files = sorted(maps_dir.glob("*.geojson"))
+    dataset_hash = content_hash([tracks_path, *map_files], {"generator": GENERATOR_VERSION, "seed": seed})
+    meta = build_samples(cols_read, maps_dir, out / "samples", preset=preset, seed=seed,
+                         cfg=ExtractConfig(), dataset_hash=dataset_hash, progress=progress)
+    manifest = {
+        "generator_version": GENERATOR_VERSION,
+        "seed": seed,
+        "n_sites": n_sites,
+        "duration_s": duration_s,
+        "vehicles_per_site": n_vehicles,
+        "tracks_file": tracks_path.name,
+        "track_rows": int(len(tracks["t"])),
+        "tracks": int(len({(s, t) for s, t in zip(tracks["site_id"], tracks["track_id"])})),
+        "content_hash": dataset_hash,
+        "splits": meta["sites"],
+        "counts": meta["counts"],
+        "skipped": meta["skipped"],
+        "samples": {preset: f"samples/{preset}"},
+        "build_seconds": {"sites_and_driving": round(t_sim, 1), "total": round(time.perf_counter() - t_start, 1)},
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    if report:
+        from model_export.world.report import write_report
+
+        write_report(out, sites, tracks, manifest, progress=progress)
+        manifest["build_seconds"]["total"] = round(time.perf_counter() - t_start, 1)
+        (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return manifest
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m model_export.generate", description=__doc__.split("\n")[0])
+    ap.add_argument("--out", required=True, type=Path, help="output folder")
+    ap.add_argument("--sites", type=int, default=30, help="number of sites (default %(default)s)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--duration-s", type=float, default=300.0, help="simulated seconds per site")
+    ap.add_argument("--vehicles", type=int, default=10, help="vehicles per site")
+    ap.add_argument("--preset", default=DEFAULT_PRESET, help="raster preset to pre-render")
+    ap.add_argument("--csv", action="store_true", help="write tracks as CSV instead of Parquet")
+    ap.add_argument("--no-report", action="store_true")
+    ap.add_argument("--small", action="store_true", help="tiny dataset for tests: 3 small sites, 60 s, 4 vehicles")
+    args = ap.parse_args(argv)
+    kw: dict[str, Any] = {}
+    if args.small:
+        args.sites, args.duration_s, args.vehicles = 3, 60.0, 4
+        kw["site_size_m"] = (900.0, 750.0)
+    m = generate(args.out, n_sites=args.sites, seed=args.seed, duration_s=args.duration_s, n_vehicles=args.vehicles,
+                 preset=args.preset, csv=args.csv, report=not args.no_report, **kw)
+    print(json.dumps({"counts": m["counts"], "build_seconds": m["build_seconds"], "content_hash": m["content_hash"]}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
