@@ -67,7 +67,16 @@ def generate(
     parts: list[dict[str, np.ndarray]] = []
     sites = []
     for sid, sseed in tqdm(site_ids(n_sites, seed), desc="sites + driving", unit="site", disable=not progress):
-        site = generate_site(sid, sseed, size_m=site_size_m) if site_size_m else generate_site(sid, sseed)
+        site = None
+        for attempt in range(5):  # the odd seed yields no valid layout: derive the next one, deterministically
+            try:
+                site = generate_site(sid, sseed + attempt, size_m=site_size_m) if site_size_m else generate_site(sid, sseed + attempt)
+                break
+            except RuntimeError as exc:
+                tqdm.write(f"{sid}: {exc}; retrying with seed {sseed + attempt + 1}")
+        if site is None:
+            raise RuntimeError(f"{sid}: no valid site layout from seeds {sseed}..{sseed + 4}")
+        sseed += attempt
         write_site_geojson(site, maps_dir / f"{sid}.geojson")
         render_site_png(site, png_dir / f"{sid}.png")
         cols = simulate_site(site, seed=sseed, duration_s=duration_s, n_vehicles=n_vehicles)
