@@ -1,0 +1,484 @@
+"""Train the MTP network on pre-rendered samples (:mod:`model_export.samples`).
+
+    python -m model_export.train --data DATA/samples/cpu96 --out runs/m5 --modes 5 --budget-min 20
+
+Design points:
+
+* **Fair budgets.** Training stops when the wall-clock budget (``--budget-min``, training +
+  validation time, summed over resumes) or ``--epochs`` runs out, whichever first — at an
+  epoch boundary or mid-epoch, always followed by a final validation and checkpoint. So
+  M = 1, 2, 3, 5 can be trained with the *same* budget.
+* **Schedule.** AdamW, linear warm-up then cosine decay, driven by *progress* =
+  max(elapsed / budget, step / (epochs · steps_per_epoch)), so the decay finishes exactly
+  when training stops whichever limit bites. ``--schedule constant --lr 1e-4`` reproduces
+  the paper (Adam 1e-4, no schedule). With only ``--epochs`` the run is fully deterministic;
+  with a time budget the schedule depends on the machine's speed (the price of fairness).
+  Default peak 1e-3 (the Table 1 models were trained with it). On a 64 px proxy (roads:
+  straight/curve/fork, 4000 samples, M = 3, batch 64) 3e-3 did better in a very short run —
+  val minADE after 186 steps 0.89 m (3e-3 cosine) vs 1.65 m (1e-3 cosine); the paper's
+  constant 1e-4 was at 5.4 m after 109 steps where 1e-3 cosine was at 2.7 m — a sweep on the
+  real data is still to do.
+* **Data.** The raster memmap (N, S, S, 3) uint8 is fancy-indexed with sorted random indices
+  per batch (sorted ⇒ sequential reads); no workers. No augmentation: a left/right mirror
+  would put vehicles on the wrong side of the road (drive side is part of the site rules).
+* **Normalisation** (state mean/std, target scale) comes from the training split and is
+  stored in the model's buffers, so the model takes raw SI inputs.
+* **Outputs** in ``--out``: ``log.jsonl`` (one JSON record per event/epoch), ``last.pt``
+  (every epoch; model, optimizer, configs, epoch, best val) and ``best.pt`` (best val minADE).
+  ``--resume`` continues from ``last.pt``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from tqdm import tqdm
+
+from model_export import metrics
+from model_export.loss import mtp_loss
+from model_export.network import ModelConfig, MTPNet, build_model, count_parameters, load_checkpoint, save_checkpoint
+from model_export.samples import SampleSet
+
+
+@dataclass
+class TrainConfig:
+    """Training run settings (stored in checkpoints and the log)."""
+
+    data: str = ""
+    out: str = ""
+    modes: int = 3
+    width_mult: float = 0.5
+    hidden: int = 512
+    dropout: float = 0.0
+    batch: int = 64
+    lr: float = 1e-3  # see the module docstring
+    weight_decay: float = 1e-4
+    schedule: str = "cosine"  # "cosine" (warm-up + cosine to final_lr_frac·lr) or "constant"
+    warmup_frac: float = 0.03
+    final_lr_frac: float = 0.02
+    grad_clip: float = 10.0
+    epochs: int | None = None
+    budget_min: float | None = 20.0
+    seed: int = 0
+    alpha: float = 1.0
+    angle_threshold_deg: float = 5.0
+    stationary_m: float = 0.5
+    threads: int = 2
+    channels_last: bool = True
+    val_batch: int = 256
+    max_val_samples: int | None = None
+    progress: bool = True
+    raster_preset: str | None = None  # None: whatever the data folder holds; else must match
+
+    def __post_init__(self) -> None:
+        if self.modes < 1:
+            raise ValueError(f"modes must be >= 1, got {self.modes!r}")
+        if self.batch < 2:
+            raise ValueError(f"batch must be >= 2 (BatchNorm), got {self.batch!r}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr!r}")
+        if self.schedule not in ("cosine", "constant"):
+            raise ValueError(f"schedule must be 'cosine' or 'constant', got {self.schedule!r}")
+        if self.epochs is None and self.budget_min is None:
+            raise ValueError("give epochs or budget_min (or both); neither means training forever")
+        if self.epochs is not None and self.epochs < 1:
+            raise ValueError(f"epochs must be >= 1, got {self.epochs!r}")
+        if self.budget_min is not None and not self.budget_min > 0:
+            raise ValueError(f"budget_min must be > 0 minutes, got {self.budget_min!r}")
+        if self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig keys {unknown}")
+        return cls(**d)
+
+
+# ------------------------------------------------------------------------------------ data
+
+
+def normalisation_stats(train: SampleSet) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
+    """From the training split: state mean (3,), state std (3,) in SI units, and the target
+    scale in metres (RMS of the agent-frame future coordinates, floored at 1 m)."""
+    state = np.asarray(train.arrays["state"], dtype=np.float64)
+    fut = np.asarray(train.arrays["future"], dtype=np.float64)
+    if state.shape[0] == 0:
+        raise ValueError("training split is empty")
+    if not np.isfinite(state).all() or not np.isfinite(fut).all():
+        raise ValueError("training split has non-finite state or future values")
+    mean = state.mean(axis=0)
+    std = np.maximum(state.std(axis=0), 1e-3)
+    scale = max(float(np.sqrt(np.mean(fut**2))), 1.0)
+    return (
+        (float(mean[0]), float(mean[1]), float(mean[2])),
+        (float(std[0]), float(std[1]), float(std[2])),
+        scale,
+    )
+
+
+def batch_indices(n: int, batch: int, rng: np.random.Generator, drop_last: bool = True) -> Iterator[npt.NDArray[np.int64]]:
+    """Shuffled batches of sorted indices into [0, n). With ``drop_last`` a short tail is dropped
+    (unless it is the only batch)."""
+    perm = rng.permutation(n)
+    for i in range(0, n, batch):
+        idx = perm[i : i + batch]
+        if drop_last and len(idx) < batch and i > 0:
+            return
+        if len(idx) < 2:  # BatchNorm needs 2 samples in training mode
+            return
+        yield np.sort(idx)
+
+
+def get_batch(ds: SampleSet, idx: npt.NDArray[np.int64]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(raster uint8 (B,S,S,3), state float32 (B,3), future float32 (B,H,2) agent-frame m)."""
+    raster = torch.from_numpy(np.ascontiguousarray(ds.rasters[idx]))
+    state = torch.from_numpy(np.ascontiguousarray(ds.arrays["state"][idx], dtype=np.float32))
+    future = torch.from_numpy(np.ascontiguousarray(ds.arrays["future"][idx], dtype=np.float32))
+    return raster, state, future
+
+
+@torch.no_grad()
+def predict(
+    model: MTPNet, ds: SampleSet, batch: int = 256, max_samples: int | None = None
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """Run the model over a split → (trajectories (N, M, H, 2) agent m, probabilities (N, M))."""
+    was_training = model.training
+    model.eval()
+    n = len(ds) if max_samples is None else min(len(ds), max_samples)
+    trajs, probs = [], []
+    for i in range(0, n, batch):
+        idx = np.arange(i, min(i + batch, n))
+        r, s, _ = get_batch(ds, idx)
+        t, _, p = model(r, s)
+        trajs.append(t.numpy())
+        probs.append(p.numpy())
+    model.train(was_training)
+    m, h = model.config.modes, model.config.horizon_steps
+    if not trajs:
+        return np.zeros((0, m, h, 2), np.float32), np.zeros((0, m), np.float32)
+    return np.concatenate(trajs), np.concatenate(probs)
+
+
+def evaluate(model: MTPNet, ds: SampleSet, batch: int = 256, max_samples: int | None = None) -> dict[str, Any]:
+    """Metrics of :func:`model_export.metrics.summarise` (minADE, minFDE, miss rate, brier-minFDE, top-1)."""
+    traj, probs = predict(model, ds, batch, max_samples)
+    gt = np.asarray(ds.arrays["future"][: traj.shape[0]], dtype=np.float64)
+    return metrics.summarise(traj, gt, probs)
+
+
+# -------------------------------------------------------------------------------- schedule
+
+
+def lr_at(progress: float, cfg: TrainConfig) -> float:
+    """Learning rate at training progress in [0, 1] (warm-up + cosine, or constant)."""
+    if cfg.schedule == "constant":
+        return cfg.lr
+    p = min(max(progress, 0.0), 1.0)
+    if cfg.warmup_frac > 0 and p < cfg.warmup_frac:
+        return cfg.lr * max(p / cfg.warmup_frac, 0.01)
+    q = (p - cfg.warmup_frac) / max(1.0 - cfg.warmup_frac, 1e-9)
+    lo = cfg.lr * cfg.final_lr_frac
+    return lo + 0.5 * (cfg.lr - lo) * (1.0 + math.cos(math.pi * q))
+
+
+# -------------------------------------------------------------------------------- training
+
+
+class _Log:
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def write(self, record: dict[str, Any]) -> None:
+        with self.path.open("a") as f:
+            f.write(json.dumps(record, default=float) + "\n")
+
+
+def _data_hash(ds: SampleSet) -> str | None:
+    """The dataset's identity from ``meta.json`` (``dataset_hash``), if recorded."""
+    for key in ("dataset_hash", "content_hash", "hash"):
+        if key in ds.meta:
+            return str(ds.meta[key])
+    return None
+
+
+def _model_config(cfg: TrainConfig, train: SampleSet) -> ModelConfig:
+    mean, std, scale = normalisation_stats(train)
+    if "step_s" not in train.meta:
+        raise ValueError(f"{cfg.data}/meta.json lacks 'step_s' (the future grid spacing, seconds)")
+    step_s = float(train.meta["step_s"])
+    return ModelConfig(
+        modes=cfg.modes,
+        horizon_steps=train.horizon_steps,
+        step_s=step_s,
+        width_mult=cfg.width_mult,
+        hidden=cfg.hidden,
+        raster_preset=train.spec.name,
+        raster_size_px=train.spec.size_px,
+        dropout=cfg.dropout,
+        state_mean=mean,
+        state_std=std,
+        target_scale_m=scale,
+    )
+
+
+def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
+    """Train per ``cfg``; returns a summary (epochs, steps, elapsed_s, best val metrics, paths)."""
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log = _Log(out / "log.jsonl")
+    train_ds = SampleSet.load(cfg.data, "train")
+    val_ds = SampleSet.load(cfg.data, "val")
+    if cfg.raster_preset is not None and cfg.raster_preset != train_ds.spec.name:
+        raise ValueError(f"raster_preset {cfg.raster_preset!r} but {cfg.data} holds {train_ds.spec.name!r}")
+    if len(train_ds) < 2:
+        raise ValueError(f"{cfg.data}: training split has {len(train_ds)} samples, need >= 2")
+
+    epoch, step, elapsed_s = 0, 0, 0.0
+    best_val: dict[str, Any] | None = None
+    best_epoch = -1
+    last = out / "last.pt"
+    if not resume and last.exists():
+        raise ValueError(f"{last} exists: pass --resume to continue it, or choose a new --out")
+    if resume:
+        if not last.is_file():
+            raise ValueError(f"--resume: {last} does not exist")
+        model, mcfg, extra = load_checkpoint(last)
+        old = TrainConfig.from_dict(extra["train_config"])
+        for k in ("modes", "width_mult", "hidden", "batch", "seed", "alpha", "angle_threshold_deg"):
+            if getattr(old, k) != getattr(cfg, k):
+                raise ValueError(f"--resume: {k} = {getattr(cfg, k)!r} differs from the checkpoint's {getattr(old, k)!r}")
+        epoch, step, elapsed_s = int(extra["epoch"]), int(extra["step"]), float(extra["elapsed_s"])
+        best_val, best_epoch = extra.get("best_val"), int(extra.get("best_epoch", -1))
+        torch.set_rng_state(extra["torch_rng"])
+    else:
+        torch.manual_seed(cfg.seed)
+        mcfg = _model_config(cfg, train_ds)
+        model = build_model(mcfg)
+    model.set_channels_last(cfg.channels_last)
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if resume:
+        opt.load_state_dict(extra["optimizer"])
+
+    steps_per_epoch = max(1, len(train_ds) // cfg.batch) if len(train_ds) >= cfg.batch else 1
+    total_steps = None if cfg.epochs is None else cfg.epochs * steps_per_epoch
+    budget_s = None if cfg.budget_min is None else cfg.budget_min * 60.0
+
+    def progress() -> float:
+        p = 0.0
+        if budget_s is not None:
+            p = max(p, elapsed_s / budget_s)
+        if total_steps is not None:
+            p = max(p, step / total_steps)
+        return p
+
+    def out_of_budget() -> bool:
+        return (budget_s is not None and elapsed_s >= budget_s) or (cfg.epochs is not None and epoch >= cfg.epochs)
+
+    log.write(
+        {
+            "event": "resume" if resume else "start",
+            "time": time.time(),
+            "train_config": asdict(cfg),
+            "model_config": mcfg.to_dict(),
+            "raster_spec": train_ds.spec.model_dump(mode="json"),
+            "data_hash": _data_hash(train_ds),
+            "n_train": len(train_ds),
+            "n_val": len(val_ds),
+            "parameters": count_parameters(model),
+            "steps_per_epoch": steps_per_epoch,
+            "epoch": epoch,
+            "step": step,
+            "elapsed_s": elapsed_s,
+        }
+    )
+    if out_of_budget():
+        log.write({"event": "end", "reason": "nothing to do: budget/epochs already spent", "epoch": epoch})
+        return {"epochs": epoch, "steps": step, "elapsed_s": elapsed_s, "best_val": best_val, "out": str(out)}
+
+    stop_reason = ""
+    while not out_of_budget():
+        rng = np.random.default_rng([cfg.seed, epoch])
+        t_epoch = time.perf_counter()
+        sums = {"loss": 0.0, "class_loss": 0.0, "regression_loss": 0.0}
+        n_batches, n_samples = 0, 0
+        partial = False
+        bar = tqdm(
+            batch_indices(len(train_ds), cfg.batch, rng),
+            total=steps_per_epoch,
+            desc=f"epoch {epoch}",
+            disable=not cfg.progress,
+            leave=False,
+            file=sys.stderr,
+        )
+        for idx in bar:
+            t0 = time.perf_counter()
+            lr = lr_at(progress(), cfg)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            raster, state, future = get_batch(train_ds, idx)
+            traj, logits, _ = model(raster, state)
+            res = mtp_loss(traj, logits, future, cfg.alpha, cfg.angle_threshold_deg, cfg.stationary_m)
+            opt.zero_grad(set_to_none=True)
+            res.loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            step += 1
+            n_batches += 1
+            n_samples += len(idx)
+            sums["loss"] += res.loss.item()
+            sums["class_loss"] += res.class_loss.item()
+            sums["regression_loss"] += res.regression_loss.item()
+            elapsed_s += time.perf_counter() - t0
+            bar.set_postfix(loss=f"{res.loss.item():.3f}", ade=f"{res.regression_loss.item():.2f}", lr=f"{lr:.1e}")
+            if budget_s is not None and elapsed_s >= budget_s:
+                partial = n_batches < steps_per_epoch
+                stop_reason = "budget"
+                break
+            if total_steps is not None and step >= total_steps:
+                stop_reason = "epochs"
+                break
+        bar.close()
+        train_s = time.perf_counter() - t_epoch
+        t_val = time.perf_counter()
+        val = evaluate(model, val_ds, cfg.val_batch, cfg.max_val_samples) if len(val_ds) else {}
+        val_s = time.perf_counter() - t_val
+        elapsed_s += val_s
+        epoch += 1
+        improved = bool(val) and (best_val is None or val["min_ade"] < best_val["min_ade"])
+        if improved:
+            best_val, best_epoch = val, epoch
+        record = {
+            "event": "epoch",
+            "epoch": epoch,
+            "partial": partial,
+            "step": step,
+            "lr": lr_at(progress(), cfg),
+            "elapsed_s": elapsed_s,
+            "train_s": train_s,
+            "val_s": val_s,
+            "samples_per_s": n_samples / max(train_s, 1e-9),
+            **{f"train_{k}": v / max(n_batches, 1) for k, v in sums.items()},
+            **{f"val_{k}": v for k, v in val.items()},
+            "best_epoch": best_epoch,
+        }
+        log.write(record)
+        extra = {
+            "train_config": asdict(cfg),
+            "optimizer": opt.state_dict(),
+            "epoch": epoch,
+            "step": step,
+            "elapsed_s": elapsed_s,
+            "val": val,
+            "best_val": best_val,
+            "best_epoch": best_epoch,
+            "raster_spec": train_ds.spec.model_dump(mode="json"),
+            "data_hash": _data_hash(train_ds),
+            "torch_rng": torch.get_rng_state(),
+        }
+        save_checkpoint(last, model, **extra)
+        if improved or not (out / "best.pt").exists():
+            save_checkpoint(out / "best.pt", model, **extra)
+        if cfg.progress:
+            print(
+                f"epoch {epoch}{' (partial)' if partial else ''}: loss {record['train_loss']:.3f} "
+                f"val minADE {val.get('min_ade', float('nan')):.3f} minFDE {val.get('min_fde', float('nan')):.3f} "
+                f"miss {val.get('miss_rate', float('nan')):.3f} [{record['samples_per_s']:.0f} samples/s, "
+                f"{elapsed_s / 60:.1f} min]",
+                file=sys.stderr,
+            )
+        if stop_reason:
+            break
+    summary = {
+        "epochs": epoch,
+        "steps": step,
+        "elapsed_s": elapsed_s,
+        "best_val": best_val,
+        "best_epoch": best_epoch,
+        "stop_reason": stop_reason or "epochs",
+        "out": str(out),
+    }
+    log.write({"event": "end", **summary})
+    return summary
+
+
+def _parse(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
+    d = TrainConfig()
+    ap = argparse.ArgumentParser(prog="python -m model_export.train", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", required=True, help="samples folder, e.g. DATA/samples/cpu96")
+    ap.add_argument("--out", required=True, help="run folder, e.g. runs/m5")
+    ap.add_argument("--modes", type=int, default=d.modes)
+    ap.add_argument("--width", type=float, default=d.width_mult, help="MobileNetV2 width multiplier")
+    ap.add_argument("--hidden", type=int, default=d.hidden)
+    ap.add_argument("--dropout", type=float, default=d.dropout)
+    ap.add_argument("--batch", type=int, default=d.batch)
+    ap.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (AdamW)")
+    ap.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    ap.add_argument("--schedule", choices=("cosine", "constant"), default=d.schedule)
+    ap.add_argument("--epochs", type=int, default=None)
+    ap.add_argument("--budget-min", type=float, default=d.budget_min, help="wall-clock budget, minutes (0 = none)")
+    ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--alpha", type=float, default=d.alpha, help="weight of the ADE term")
+    ap.add_argument("--angle-threshold", type=float, default=d.angle_threshold_deg, help="degrees")
+    ap.add_argument("--threads", type=int, default=d.threads)
+    ap.add_argument("--no-channels-last", action="store_true")
+    ap.add_argument("--max-val", type=int, default=None, help="validate on at most this many samples")
+    ap.add_argument("--preset", default=None, help="expected raster preset (checked against the data)")
+    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    a = ap.parse_args(argv)
+    cfg = TrainConfig(
+        data=a.data,
+        out=a.out,
+        modes=a.modes,
+        width_mult=a.width,
+        hidden=a.hidden,
+        dropout=a.dropout,
+        batch=a.batch,
+        lr=a.lr,
+        weight_decay=a.weight_decay,
+        schedule=a.schedule,
+        epochs=a.epochs,
+        budget_min=a.budget_min if a.budget_min and a.budget_min > 0 else None,
+        seed=a.seed,
+        alpha=a.alpha,
+        angle_threshold_deg=a.angle_threshold,
+        threads=a.threads,
+        channels_last=not a.no_channels_last,
+        max_val_samples=a.max_val,
+        progress=not a.no_progress,
+        raster_preset=a.preset,
+    )
+    return cfg, bool(a.resume)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI entry point; returns the exit status."""
+    try:
+        cfg, resume = _parse(argv)
+        summary = train(cfg, resume=resume)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,145 @@
+"""Training loop: one short epoch on a tiny fake samples folder, checkpoint, resume, log."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model_export.network import load_checkpoint
+from model_export.samples import SampleSet
+from model_export.train import TrainConfig, batch_indices, lr_at, main, normalisation_stats, train
+from service.raster import RasterSpec
+
+torch.set_num_threads(1)
+S, H, K = 32, 12, 6
+
+
+def write_fake_samples(folder: Path, sizes: dict[str, int], seed: int = 0) -> Path:
+    """A samples folder in the :mod:`model_export.samples` format with 32 px rasters."""
+    rng = np.random.default_rng(seed)
+    spec = RasterSpec(name="test32", size_px=S, pixel_size_m=2.0, agent_px=(S / 2, S / 4),
+                      history_steps=K, history_step_s=0.5, fade_delta=0.1)
+    folder.mkdir(parents=True, exist_ok=True)
+    for split, n in sizes.items():
+        speed = rng.uniform(2.0, 12.0, n)
+        yaw = rng.uniform(-0.1, 0.1, n)
+        t = 0.5 * np.arange(1, H + 1)
+        s = speed[:, None] * t
+        fut = np.stack([s * np.cos(yaw[:, None] * t / 2), s * np.sin(yaw[:, None] * t / 2)], -1)
+        hist = np.full((n, K, 7), np.nan, np.float32)
+        hist[:, :, 0] = -0.5 * np.arange(K - 1, -1, -1)
+        hist[:, :, 1] = speed[:, None] * hist[:, :, 0]
+        hist[:, :, 2] = 0.0
+        hist[:, :, 3] = 0.0
+        hist[:, :, 4] = speed[:, None]
+        hist[:, :, 5] = 0.0
+        hist[:, :, 6] = yaw[:, None]
+        arrays: dict[str, np.ndarray] = {
+            "state": np.stack([speed, np.zeros(n), yaw], 1).astype(np.float32),
+            "history": hist,
+            "history_len": np.full(n, K, np.int16),
+            "pose": np.zeros((n, 3)),
+            "future": fut.astype(np.float32),
+            "future_site": fut.astype(np.float64),
+            "site": np.zeros(n, np.int16),
+            "track_id": np.arange(n, dtype=np.int32),
+            "t": np.arange(n, dtype=np.float64),
+            "vehicle": np.zeros(n, np.int8),
+            "length_m": np.full(n, 5.0, np.float32),
+            "width_m": np.full(n, 2.0, np.float32),
+            "manoeuvre": np.zeros(n, np.int8),
+        }
+        np.savez(folder / f"{split}.npz", **arrays)  # type: ignore[arg-type]
+        rasters = rng.integers(0, 256, size=(n, S, S, 3), dtype=np.uint8)
+        rasters.tofile(folder / f"{split}_raster.u8")
+    meta = {"raster_spec": spec.model_dump(), "horizon_steps": H, "step_s": 0.5,
+            "splits": sizes, "sites": {}, "vehicle_types": [], "manoeuvres": [], "dataset_hash": "fake"}
+    (folder / "meta.json").write_text(json.dumps(meta))
+    return folder
+
+
+@pytest.fixture()
+def data(tmp_path: Path) -> Path:
+    return write_fake_samples(tmp_path / "samples" / "test32", {"train": 48, "val": 16, "test": 8})
+
+
+def small_cfg(data: Path, out: Path, **kw: object) -> TrainConfig:
+    base: dict[str, object] = dict(data=str(data), out=str(out), modes=2, width_mult=0.25, hidden=32,
+                                   batch=16, epochs=1, budget_min=None, threads=1, progress=False)
+    base.update(kw)
+    return TrainConfig(**base)  # type: ignore[arg-type]
+
+
+def read_log(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+
+
+def test_one_epoch_checkpoint_and_resume(data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    summary = train(small_cfg(data, out))
+    assert summary["epochs"] == 1 and summary["steps"] == 3
+    assert (out / "last.pt").is_file() and (out / "best.pt").is_file()
+    model, mcfg, extra = load_checkpoint(out / "last.pt")
+    assert mcfg.modes == 2 and mcfg.raster_size_px == S and mcfg.raster_preset == "test32"
+    assert extra["epoch"] == 1 and extra["step"] == 3 and "optimizer" in extra
+    assert extra["raster_spec"]["size_px"] == S and extra["data_hash"] == "fake"
+    assert set(extra["val"]) >= {"min_ade", "min_fde", "miss_rate"}
+    # normalisation comes from the training split
+    mean, std, scale = normalisation_stats(SampleSet.load(data, "train"))
+    assert mcfg.state_mean == pytest.approx(mean) and mcfg.target_scale_m == pytest.approx(scale)
+    log = read_log(out)
+    assert [r["event"] for r in log] == ["start", "epoch", "end"]
+    assert np.isfinite(log[1]["train_loss"]) and np.isfinite(log[1]["val_min_ade"])
+
+    # resume for one more epoch
+    summary2 = train(small_cfg(data, out, epochs=2), resume=True)
+    assert summary2["epochs"] == 2 and summary2["steps"] == 6
+    _, _, extra2 = load_checkpoint(out / "last.pt")
+    assert extra2["epoch"] == 2 and extra2["elapsed_s"] > extra["elapsed_s"]
+    assert [r["event"] for r in read_log(out)][3:] == ["resume", "epoch", "end"]
+    with pytest.raises(ValueError, match="--resume"):
+        train(small_cfg(data, out))  # refuses to overwrite a run silently
+    with pytest.raises(ValueError, match="differs"):
+        train(small_cfg(data, out, epochs=3, modes=3), resume=True)
+
+
+def test_deterministic_with_seed(data: Path, tmp_path: Path) -> None:
+    a = train(small_cfg(data, tmp_path / "a"))
+    b = train(small_cfg(data, tmp_path / "b"))
+    assert a["best_val"]["min_ade"] == pytest.approx(b["best_val"]["min_ade"], rel=1e-5)
+
+
+def test_budget_stops_mid_epoch_with_final_validation(data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "budget"
+    summary = train(small_cfg(data, out, epochs=None, budget_min=1e-6))
+    assert summary["stop_reason"] == "budget" and summary["steps"] == 1
+    rec = [r for r in read_log(out) if r["event"] == "epoch"]
+    assert len(rec) == 1 and rec[0]["partial"] is True and "val_min_ade" in rec[0]
+    assert (out / "best.pt").is_file()
+
+
+def test_cli(data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "cli"
+    rc = main(["--data", str(data), "--out", str(out), "--modes", "1", "--width", "0.25", "--hidden", "16",
+               "--batch", "24", "--epochs", "1", "--budget-min", "0", "--threads", "1", "--no-progress"])
+    assert rc == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["epochs"] == 1
+    assert main(["--data", str(tmp_path / "nope"), "--out", str(out), "--epochs", "1"]) == 2
+
+
+def test_schedule_and_batches() -> None:
+    cfg = TrainConfig(lr=1e-3, warmup_frac=0.1, final_lr_frac=0.0, epochs=1)
+    assert lr_at(0.05, cfg) == pytest.approx(5e-4)
+    assert lr_at(0.1, cfg) == pytest.approx(1e-3)
+    assert lr_at(1.0, cfg) == pytest.approx(0.0, abs=1e-12)
+    assert lr_at(0.3, TrainConfig(lr=1e-4, schedule="constant", epochs=1)) == 1e-4
+    idx = list(batch_indices(10, 4, np.random.default_rng(0)))
+    assert [len(i) for i in idx] == [4, 4]  # short tail dropped
+    assert all(np.all(np.diff(i) > 0) for i in idx)  # sorted for sequential memmap reads
+    assert len(np.unique(np.concatenate(idx))) == 8
+    with pytest.raises(ValueError, match="epochs or budget_min"):
+        TrainConfig(epochs=None, budget_min=None)
