@@ -1,17 +1,114 @@
-"""``python -m service``: until the prediction API lands, render a sample raster of the default site."""
+"""``python -m service``: serve the prediction API with uvicorn (settings from ``MMP_*`` environment variables).
+
+Loads the model and the maps before binding the port, so a missing or broken file ends the
+process at once with exit status 2 and one line on stderr naming the path and the problem.
+
+SIGTERM (or Ctrl+C): readiness answers 503 ``draining`` for ``MMP_DRAIN_DELAY_S`` while
+requests are still served (load balancers take the instance out), then the server stops
+accepting, in-flight requests get ``MMP_GRACEFUL_TIMEOUT_S`` to finish, and the process exits 0.
+A second signal skips the drain delay.
+"""
 
 from __future__ import annotations
 
+import argparse
+import logging
+import signal
 import sys
-from pathlib import Path
+import time
+from collections.abc import Callable, Sequence
+from types import FrameType
 
-from service.render import main as render_main
+import uvicorn
+from pydantic import ValidationError
+
+from service.maps import MapError
+from service.model import ModelError
+from service.settings import Settings
+
+log = logging.getLogger("service")
 
 
-def main() -> int:
-    maps = Path(__file__).resolve().parents[1] / "maps" / "demo-pit.geojson"
-    return render_main(["--map", str(maps), "--x", "-250", "--y", "-5", "--heading", "0.1", "--out", "sample_raster.png",
-                        "--site-png", "sample_site.png"])
+class DrainingServer(uvicorn.Server):
+    """uvicorn's server with a drain phase before its graceful shutdown, exiting 0 after a signal."""
+
+    def __init__(self, config: uvicorn.Config, on_drain: Callable[[], None], drain_delay_s: float) -> None:
+        super().__init__(config)
+        self._on_drain = on_drain
+        self._drain_delay_s = drain_delay_s
+        self._drain_requested = False
+        self._drain_deadline: float | None = None
+
+    def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+        # A signal handler: only set flags here (on_tick, on the event loop, does the rest).
+        if not self._drain_requested:
+            self._drain_requested = True
+            return
+        if self.should_exit and sig == signal.SIGINT:
+            self.force_exit = True
+        self.should_exit = True
+
+    async def on_tick(self, counter: int) -> bool:
+        if self._drain_requested and self._drain_deadline is None:
+            self._drain_deadline = time.monotonic() + self._drain_delay_s
+            self._on_drain()
+            log.info("draining", extra={"drain_delay_s": self._drain_delay_s})
+        if self._drain_deadline is not None and time.monotonic() >= self._drain_deadline:
+            self.should_exit = True
+        return await super().on_tick(counter)
+
+
+def _settings_help() -> str:
+    lines = ["environment (prefix MMP_):"]
+    for name, f in Settings.model_fields.items():
+        lines.append(f"  MMP_{name.upper():<26} default {f.default!s:<22} {f.description or ''}")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m service", description="Serve the mine-motion-prediction API.", epilog=_settings_help(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.parse_args(argv)
+    try:
+        settings = Settings()
+    except ValidationError as exc:
+        problems = "; ".join(
+            (f"MMP_{'.'.join(str(p) for p in e['loc']).upper()}: " if e["loc"] else "") + e["msg"] for e in exc.errors()
+        )
+        print(f"error: invalid settings: {problems}", file=sys.stderr)
+        return 2
+
+    from service.api import create_app
+    from service.logs import configure_logging
+    from service.predictor import load_resources
+
+    path = settings.model_path.resolve()
+    if not path.is_file():
+        print(f"error: model file not found: {path} (set MMP_MODEL_PATH)", file=sys.stderr)
+        return 2
+    try:
+        resources = load_resources(settings)
+    except (ModelError, MapError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    configure_logging(settings.log_level)
+    app = create_app(settings, resources)
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_config=None,
+        log_level=settings.log_level,
+        access_log=False,
+        lifespan="on",
+        timeout_graceful_shutdown=settings.graceful_timeout_s,
+        server_header=False,
+    )
+    server = DrainingServer(config, on_drain=app.state.mmp.begin_drain, drain_delay_s=settings.drain_delay_s)
+    server.run()
+    return 0 if server.started else 1
 
 
 if __name__ == "__main__":

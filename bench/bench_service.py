@@ -1,0 +1,240 @@
+"""Benchmark of the prediction service against bare onnxruntime on the same model (not a test).
+
+    python bench/bench_service.py [--model models/default.onnx] [--maps maps] [--threads 1] [--seconds 5]
+
+1. Bare onnxruntime (same file, same thread settings as the service): time per agent at batch 1
+   and batch 32, on real rasters of the sample site.
+2. Starts ``python -m service`` on a free 127.0.0.1 port and drives it from another process
+   (``--client``, over loopback, keep-alive): 1-agent and 32-agent requests one at a time
+   (latency p50/p95/p99), then several connections sending 32-agent requests back to back
+   (throughput at saturation, agents/s). Every loop is bounded in count and in time.
+3. Prints the figures, the ratio of service throughput to bare onnxruntime throughput at
+   batch 32, and whether the targets hold (ratio ≥ 0.8; 1-agent p50 within 2 ms of bare batch 1).
+
+The client shares the machine's cores with the server: on a small machine its own CPU use
+lowers the measured throughput.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _pct(values: list[float], q: float) -> float:
+    if not values:
+        return math.nan
+    v = sorted(values)
+    return v[min(len(v) - 1, max(0, math.ceil(q / 100.0 * len(v)) - 1))]
+
+
+def _agents(site: Any, n: int, seed: int = 0) -> list[dict[str, Any]]:
+    """n agents with straight 3 s histories ending on drivable pixels of the site (site frame)."""
+    rng = np.random.default_rng(seed)
+    bm = site.bitmap
+    rows, cols = np.nonzero(bm.mask)
+    pick = rng.choice(len(rows), size=n, replace=len(rows) < n)
+    out = []
+    for i, k in enumerate(pick):
+        x = bm.x0_m + (cols[k] + 0.5) * bm.pixel_size_m
+        y = bm.y_top_m - (rows[k] + 0.5) * bm.pixel_size_m
+        h = float(rng.uniform(-math.pi, math.pi))
+        v = float(rng.uniform(3.0, 12.0))
+        hist = [{"t": 1765600000.0 + 0.5 * j, "x": x - v * 0.5 * (6 - 1 - j) * math.cos(h),
+                 "y": y - v * 0.5 * (6 - 1 - j) * math.sin(h), "heading": h, "speed": v, "accel": 0.0, "yaw_rate": 0.0}
+                for j in range(6)]
+        out.append({"agent_id": f"a{i}", "vehicle_type": "dump_truck", "history": hist})
+    return out
+
+
+def _body(site_id: str, agents: list[dict[str, Any]]) -> bytes:
+    return json.dumps({"site_id": site_id, "frame": "local", "filter_non_drivable": True, "agents": agents}).encode()
+
+
+# ----------------------------------------------------------------------------- bare onnxruntime
+
+
+def bare_onnxruntime(model_path: Path, maps: Path, threads: int, seconds: float) -> dict[str, float]:
+    from service.history import resample
+    from service.maps import load_maps_dir
+    from service.model import load_model
+    from service.raster import rasterize_batch
+
+    model = load_model(model_path, intra_op_threads=threads)
+    site = next(iter(load_maps_dir(maps).values()))
+    spec = model.spec
+    agents = _agents(site, 32)
+    hists = []
+    for a in agents:
+        cols = {k: [s[k] for s in a["history"]] for k in ("t", "x", "y", "heading", "speed", "accel", "yaw_rate")}
+        hists.append(resample(**cols, steps=spec.history_steps, step_s=spec.history_step_s))
+    rasters = rasterize_batch(site, hists, [(9.0, 4.0)] * 32, spec)
+    states = np.stack([h.state_vector for h in hists])
+    out: dict[str, float] = {}
+    for b, max_runs in ((1, 2000), (32, 300)):
+        r, s = np.ascontiguousarray(rasters[:b]), np.ascontiguousarray(states[:b])
+        for _ in range(5):
+            model.run(r, s)
+        times = []
+        t_end = time.perf_counter() + seconds
+        while len(times) < max_runs and time.perf_counter() < t_end:
+            t0 = time.perf_counter()
+            model.run(r, s)
+            times.append(time.perf_counter() - t0)
+        out[f"batch{b}_ms"] = statistics.median(times) * 1e3
+        out[f"batch{b}_per_agent_ms"] = statistics.median(times) * 1e3 / b
+    out["throughput_b32_agents_s"] = 32.0 / (out["batch32_ms"] / 1e3)
+    return out
+
+
+# ----------------------------------------------------------------------------- client (separate process)
+
+
+def client(url: str, maps: Path, seconds: float, connections: int) -> dict[str, Any]:
+    import httpx
+
+    from service.maps import load_maps_dir
+
+    site = next(iter(load_maps_dir(maps).values()))
+    b1 = _body(site.site_id, _agents(site, 1, seed=1))
+    b32 = _body(site.site_id, _agents(site, 32, seed=2))
+    headers = {"content-type": "application/json"}
+    res: dict[str, Any] = {}
+
+    def sequential(body: bytes, max_n: int) -> list[float]:
+        lat = []
+        with httpx.Client(base_url=url, timeout=30.0) as c:
+            for _ in range(20):
+                c.post("/predict", content=body, headers=headers).raise_for_status()
+            t_end = time.perf_counter() + seconds
+            while len(lat) < max_n and time.perf_counter() < t_end:
+                t0 = time.perf_counter()
+                r = c.post("/predict", content=body, headers=headers)
+                lat.append(time.perf_counter() - t0)
+                r.raise_for_status()
+        return lat
+
+    for name, body, max_n in (("agents1", b1, 3000), ("agents32", b32, 1000)):
+        lat = sequential(body, max_n)
+        res[name] = {"n": len(lat), "p50_ms": _pct(lat, 50) * 1e3, "p95_ms": _pct(lat, 95) * 1e3, "p99_ms": _pct(lat, 99) * 1e3}
+
+    counts = [0] * connections
+    errors = [0] * connections
+    stop = time.perf_counter() + seconds
+
+    def hammer(k: int) -> None:
+        with httpx.Client(base_url=url, timeout=30.0) as c:
+            while time.perf_counter() < stop and counts[k] < 100_000:
+                r = c.post("/predict", content=b32, headers=headers)
+                if r.status_code == 200:
+                    counts[k] += 32
+                else:
+                    errors[k] += 1
+
+    threads = [threading.Thread(target=hammer, args=(k,)) for k in range(connections)]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    dt = time.perf_counter() - t0
+    res["saturation"] = {"connections": connections, "agents_s": sum(counts) / dt, "non_200": sum(errors)}
+    return res
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", type=Path, default=REPO / "models" / "default.onnx")
+    ap.add_argument("--maps", type=Path, default=REPO / "maps")
+    ap.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads, bare and in the service")
+    ap.add_argument("--seconds", type=float, default=5.0, help="time bound of each measurement")
+    ap.add_argument("--connections", type=int, default=4, help="concurrent connections at saturation")
+    ap.add_argument("--client", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.client:
+        print(json.dumps(client(args.client, args.maps, args.seconds, args.connections)))
+        return 0
+    if not args.model.is_file():
+        print(f"error: model file not found: {args.model}", file=sys.stderr)
+        return 2
+    bare = bare_onnxruntime(args.model, args.maps, args.threads, args.seconds)
+    port = _free_port()
+    env = dict(os.environ, MMP_MODEL_PATH=str(args.model), MMP_MAPS_DIR=str(args.maps), MMP_HOST="127.0.0.1",
+               MMP_PORT=str(port), MMP_ORT_INTRA_OP_THREADS=str(args.threads), MMP_ACCESS_LOG="false",
+               MMP_LOG_LEVEL="warning", MMP_DRAIN_DELAY_S="0")
+    server = subprocess.Popen([sys.executable, "-m", "service"], cwd=str(REPO), env=env)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        import httpx
+
+        deadline = time.monotonic() + 120
+        while True:
+            if server.poll() is not None:
+                print(f"error: server exited with {server.returncode}", file=sys.stderr)
+                return 1
+            try:
+                if httpx.get(url + "/health/ready", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                print("error: server not ready after 120 s", file=sys.stderr)
+                return 1
+            time.sleep(0.2)
+        out = subprocess.run(
+            [sys.executable, __file__, "--client", url, "--maps", str(args.maps), "--seconds", str(args.seconds),
+             "--connections", str(args.connections)],
+            check=True, capture_output=True, text=True, timeout=20 * args.seconds + 120,
+        )
+        svc = json.loads(out.stdout)
+    finally:
+        server.send_signal(signal.SIGTERM)
+        try:
+            server.wait(30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+    ratio = svc["saturation"]["agents_s"] / bare["throughput_b32_agents_s"]
+    gap = svc["agents1"]["p50_ms"] - bare["batch1_ms"]
+    print(f"model {args.model.name}, onnxruntime intra-op threads {args.threads}, {os.cpu_count()} CPUs")
+    print(f"bare onnxruntime   batch 1: {bare['batch1_ms']:.3f} ms/agent   batch 32: {bare['batch32_per_agent_ms']:.3f} ms/agent "
+          f"({bare['throughput_b32_agents_s']:.0f} agents/s)")
+    for k, label in (("agents1", "1-agent "), ("agents32", "32-agent")):
+        r = svc[k]
+        print(f"service {label} request latency  p50 {r['p50_ms']:.2f} ms  p95 {r['p95_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms"
+              f"  (n={r['n']})")
+    sat = svc["saturation"]
+    print(f"service throughput at saturation ({sat['connections']} connections x 32 agents): {sat['agents_s']:.0f} agents/s"
+          f" (non-200: {sat['non_200']})")
+    print(f"throughput ratio service / bare batch-32: {ratio:.2f}  (target >= 0.8: {'met' if ratio >= 0.8 else 'NOT met'})")
+    print(f"1-agent p50 - bare batch-1: {gap:.2f} ms  (target <= 2 ms: {'met' if gap <= 2.0 else 'NOT met'})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,452 @@
+"""The FastAPI application: thin routes, the HTTP edge (limits, request ids, metrics, logs) and error mapping.
+
+``create_app(settings)`` builds an app whose lifespan loads the model and the maps (unless
+``resources`` are handed in, as ``python -m service`` does after checking them), starts the
+inference worker and warms the model up in the background; ``/health/ready`` turns 200 when
+that is done and 503 again once draining starts.
+
+Status codes: 200; 404 unknown ``site_id``; 413 body over ``MMP_MAX_BODY_BYTES`` (refused from
+Content-Length or while counting the streamed bytes, before any parsing) or more agents than
+``MMP_MAX_AGENTS_PER_REQUEST``; 415 a body that is not ``application/json``; 422 schema and
+meaning errors (FastAPI's ``detail`` list); 503 + ``Retry-After`` when not ready or overloaded.
+A 500 means a fault of the service, never of the request.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import re
+import time
+import uuid
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+from typing import Annotated, Any
+
+from fastapi import Depends, FastAPI, Request
+from fastapi.openapi.utils import get_openapi
+from fastapi.responses import JSONResponse, Response
+from starlette.routing import Match
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service import __version__
+from service.errors import RequestInvalid, TooLarge, Unavailable, UnknownSite
+from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
+from service.metrics import ServiceMetrics
+from service.predictor import Predictor, Resources, load_resources
+from service.schemas import (
+    EXAMPLES,
+    ErrorResponse,
+    LiveResponse,
+    ModelDescription,
+    PredictRequest,
+    PredictResponse,
+    ReadyResponse,
+    SitesResponse,
+    ValidationErrorResponse,
+)
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+access_log = logging.getLogger("service.access")
+
+REQUEST_ID_RE = re.compile(r"^[A-Za-z0-9._:/+=@-]{1,128}$")
+UNMATCHED = "<unmatched>"
+_BODY_METHODS = {"POST", "PUT", "PATCH"}
+
+
+@dataclass
+class AppState:
+    """Everything the routes need, on ``app.state.mmp``."""
+
+    settings: Settings
+    metrics: ServiceMetrics
+    predictor: Predictor | None = None
+    draining: bool = False
+    warm_task: asyncio.Task[None] | None = field(default=None, repr=False)
+
+    def begin_drain(self) -> None:
+        """Readiness turns 503 'draining'; requests are still served until the server stops accepting."""
+        self.draining = True
+        if self.predictor is not None:
+            self.predictor.drain()
+        self.metrics.ready.set(0)
+
+    def readiness(self) -> tuple[bool, str]:
+        if self.draining:
+            return False, "draining"
+        if self.predictor is None:
+            return False, "starting"
+        ok, reason = self.predictor.readiness()
+        return ok, reason or "ready"
+
+
+def _error(status: int, detail: str, request: Request | None = None, **extra: Any) -> JSONResponse:
+    body: dict[str, Any] = {"detail": detail}
+    body.update({k: v for k, v in extra.items() if v is not None})
+    if request is not None and "mmp" in request.scope:
+        body["request_id"] = request.scope["mmp"]["request_id"]
+    return JSONResponse(body, status_code=status)
+
+
+# ----------------------------------------------------------------------------- the HTTP edge
+
+
+class EdgeMiddleware:
+    """Pure ASGI: request id, body limit, in-flight gauge, per-route metrics, one JSON log line, 500 on a crash."""
+
+    def __init__(self, app: ASGIApp, *, fastapi_app: FastAPI, state: AppState) -> None:
+        self.app = app
+        self.fastapi_app = fastapi_app
+        self.state = state
+
+    def _route(self, scope: Scope) -> str:
+        for route in self.fastapi_app.router.routes:
+            match, _ = route.matches(scope)
+            if match != Match.NONE:
+                return str(getattr(route, "path", UNMATCHED))
+        return UNMATCHED
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        st = self.state
+        headers = dict(scope.get("headers") or [])
+        raw_id = headers.get(b"x-request-id", b"").decode("latin-1")
+        rid = raw_id if REQUEST_ID_RE.match(raw_id) else uuid.uuid4().hex
+        ctx: dict[str, Any] = {"request_id": rid}
+        scope["mmp"] = ctx
+        method = scope["method"]
+        route = self._route(scope)
+        status = [500]
+        started = [False]
+
+        async def send_wrapped(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                status[0] = int(message["status"])
+                started[0] = True
+                message["headers"] = [*message.get("headers", []), (b"x-request-id", rid.encode("latin-1"))]
+            await send(message)
+
+        st.metrics.inflight.inc()
+        try:
+            app_receive = receive
+            if method in _BODY_METHODS:
+                body_or_error = await self._read_body(headers, receive)
+                if isinstance(body_or_error, str):
+                    await self._send_json(send_wrapped, 413, {"detail": body_or_error, "request_id": rid}, close=True)
+                    return
+                app_receive = _replay(body_or_error, receive)
+            await self.app(scope, app_receive, send_wrapped)
+        except Exception:
+            log.exception("unhandled error", extra={"request_id": rid, "route": route})
+            if not started[0]:
+                await self._send_json(send_wrapped, 500, {"detail": "internal error", "request_id": rid})
+        finally:
+            st.metrics.inflight.dec()
+            dt = time.perf_counter() - t0
+            st.metrics.requests.inc(route=route, method=method, status=str(status[0]))
+            st.metrics.latency.observe(dt, route=route, method=method)
+            if st.settings.access_log:
+                client = scope.get("client")
+                access_log.info("request", extra={
+                    "request_id": rid, "method": method, "route": route, "path": scope.get("path"), "status": status[0],
+                    "duration_ms": round(dt * 1000.0, 3), "client": f"{client[0]}:{client[1]}" if client else None,
+                    **{k: v for k, v in ctx.items() if k != "request_id"},
+                })
+
+    async def _read_body(self, headers: dict[bytes, bytes], receive: Receive) -> bytes | str:
+        """The whole body, or a 413 message. Refuses from Content-Length before reading, else while counting."""
+        limit = self.state.settings.max_body_bytes
+        cl = headers.get(b"content-length")
+        if cl is not None:
+            try:
+                declared = int(cl)
+            except ValueError:
+                declared = -1
+            if declared > limit:
+                return f"request body of {declared} bytes exceeds the {limit} byte limit (MMP_MAX_BODY_BYTES)"
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                break
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > limit:
+                return f"request body exceeds the {limit} byte limit (MMP_MAX_BODY_BYTES)"
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        return b"".join(chunks)
+
+    @staticmethod
+    async def _send_json(send: Send, status: int, body: dict[str, Any], close: bool = False) -> None:
+        data = json.dumps(body).encode()
+        headers = [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode())]
+        if close:
+            headers.append((b"connection", b"close"))
+        await send({"type": "http.response.start", "status": status, "headers": headers})
+        await send({"type": "http.response.body", "body": data})
+
+
+def _replay(body: bytes, receive: Receive) -> Receive:
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return replay
+
+
+# ----------------------------------------------------------------------------- dependencies and routes
+
+
+def _state(request: Request) -> AppState:
+    st: AppState = request.app.state.mmp
+    return st
+
+
+async def get_predictor(request: Request) -> Predictor:
+    """The loaded predictor, or 503 'not_ready' while starting (async: FastAPI would run a plain def on a thread)."""
+    p = _state(request).predictor
+    if p is None:
+        raise Unavailable("not_ready", "the model and maps are still loading")
+    return p
+
+
+PredictorDep = Annotated[Predictor, Depends(get_predictor)]
+
+
+def _require_json(request: Request) -> None:
+    ctype = request.headers.get("content-type", "")
+    media = ctype.split(";", 1)[0].strip().lower()
+    if media != "application/json" and not (media.startswith("application/") and media.endswith("+json")):
+        raise _UnsupportedMedia(ctype)
+
+
+class _UnsupportedMedia(ValueError):
+    def __init__(self, ctype: str) -> None:
+        super().__init__(f"Content-Type {ctype!r} is not supported; send the body as application/json" if ctype
+                         else "Content-Type is missing; send the body as application/json")
+
+
+_503 = {
+    "model": ErrorResponse,
+    "description": "Not ready (starting, warming up) or overloaded (queue full); retry after Retry-After seconds.",
+    "headers": {"Retry-After": {"description": "Seconds to wait before retrying.", "schema": {"type": "integer"}}},
+}
+_PREDICT_ERRORS: dict[int | str, dict[str, Any]] = {
+    404: {"model": ErrorResponse, "description": "Unknown site_id; `loaded_sites` lists the loaded ones."},
+    413: {"model": ErrorResponse, "description": "Body over MMP_MAX_BODY_BYTES, or more agents than MMP_MAX_AGENTS_PER_REQUEST."},
+    415: {"model": ErrorResponse, "description": "The body is not application/json."},
+    422: {"model": ValidationErrorResponse, "description": "Schema or meaning errors, each naming the field path and the problem."},
+    500: {"model": ErrorResponse, "description": "A fault of the service (never of the request)."},
+    503: _503,
+}
+_REQUEST_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/json": {
+            "schema": {"$ref": "#/components/schemas/PredictRequest"},
+            "examples": {
+                "local": {"summary": "Site frame (x/y metres)", "value": EXAMPLES["local"]},
+                "wgs84": {"summary": "WGS84 (lon/lat degrees)", "value": EXAMPLES["wgs84"]},
+            },
+        }},
+    }
+}
+
+
+def _routes(app: FastAPI) -> None:
+    @app.post(
+        "/predict",
+        summary="Predict several 6-second futures per agent",
+        response_model=None,
+        responses={200: {"model": PredictResponse, "description": "Predictions in request order."}, **_PREDICT_ERRORS},
+        openapi_extra=_REQUEST_BODY,
+        tags=["prediction"],
+    )
+    async def predict(request: Request, predictor: PredictorDep) -> Response:
+        """Modes sorted by probability (descending, summing to 1), trajectory points in the request's frame.
+
+        With `filter_non_drivable` (default) a mode whose path crosses non-drivable ground gets probability 0 and the
+        rest are renormalised; if every mode fails the raw probabilities stand and `warnings` says so.
+        """
+        _require_json(request)
+        body = await request.body()
+        data = await predictor.predict(body, request.scope.get("mmp"))
+        return Response(data, media_type="application/json")
+
+    @app.post(
+        "/v1/render",
+        summary="PNG of the raster the model saw, with the predicted modes drawn on it",
+        response_class=Response,
+        responses={200: {"content": {"image/png": {}}, "description": "RGB PNG, 4x the raster size."}, **_PREDICT_ERRORS},
+        openapi_extra=_REQUEST_BODY,
+        tags=["prediction"],
+    )
+    async def render(request: Request, predictor: PredictorDep) -> Response:
+        """The same body as `/predict` with exactly one agent. Modes are shaded by probability (darkest = likeliest);
+        non-drivable ones are dashed orange with an X at their end."""
+        _require_json(request)
+        body = await request.body()
+        png = await predictor.render(body, request.scope.get("mmp"))
+        return Response(png, media_type="image/png")
+
+    @app.get("/health/live", response_model=LiveResponse, tags=["operations"], summary="Liveness: the process is up")
+    async def live() -> LiveResponse:
+        """Never touches the model."""
+        return LiveResponse()
+
+    @app.get(
+        "/health/ready", response_model=ReadyResponse, tags=["operations"],
+        summary="Readiness: model and maps loaded, warmed up, not draining",
+        responses={503: {"model": ReadyResponse, "description": "Not ready; `reason` says why."}},
+    )
+    async def ready(request: Request) -> JSONResponse:
+        ok, reason = _state(request).readiness()
+        if ok:
+            return JSONResponse({"status": "ready", "reason": None})
+        return JSONResponse({"status": "not_ready", "reason": reason}, status_code=503,
+                            headers={"Retry-After": str(_state(request).settings.retry_after_s)})
+
+    @app.get(
+        "/metrics", tags=["operations"], summary="Prometheus metrics (text format 0.0.4)", response_class=Response,
+        responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text exposition."}},
+    )
+    async def metrics(request: Request) -> Response:
+        st = _state(request)
+        if st.predictor is not None:
+            st.metrics.queue_depth.set(st.predictor.batcher.queued_agents)
+            st.metrics.preparing.set(st.predictor.batcher.admitted_agents - st.predictor.batcher.queued_agents)
+        st.metrics.ready.set(1 if st.readiness()[0] else 0)
+        return Response(st.metrics.render(), media_type=METRICS_CONTENT_TYPE)
+
+    @app.get(
+        "/v1/model", response_model=ModelDescription, tags=["model"],
+        summary="The model's metadata, file hash and evaluation figures", responses={503: _503},
+    )
+    async def model(predictor: PredictorDep) -> JSONResponse:
+        return JSONResponse(predictor.model.describe())
+
+    @app.get("/v1/sites", response_model=SitesResponse, tags=["model"], summary="Loaded sites", responses={503: _503})
+    async def sites(predictor: PredictorDep) -> JSONResponse:
+        return JSONResponse({"sites": [s.summary() for s in predictor.sites.values()]})
+
+
+def _exception_handlers(app: FastAPI) -> None:
+    async def invalid(request: Request, exc: Exception) -> Response:
+        assert isinstance(exc, RequestInvalid)
+        return JSONResponse({"detail": exc.errors}, status_code=422)
+
+    async def unknown_site(request: Request, exc: Exception) -> Response:
+        assert isinstance(exc, UnknownSite)
+        return _error(404, str(exc), request, loaded_sites=exc.loaded)
+
+    async def too_large(request: Request, exc: Exception) -> Response:
+        return _error(413, str(exc), request)
+
+    async def unsupported(request: Request, exc: Exception) -> Response:
+        return _error(415, str(exc), request)
+
+    async def unavailable(request: Request, exc: Exception) -> Response:
+        assert isinstance(exc, Unavailable)
+        st = _state(request)
+        st.metrics.shed.inc(reason=exc.reason)
+        resp = _error(503, str(exc), request, reason=exc.reason)
+        resp.headers["Retry-After"] = str(st.settings.retry_after_s)
+        return resp
+
+    handlers: dict[type[Exception], Callable[[Request, Exception], Awaitable[Response]]] = {
+        RequestInvalid: invalid, UnknownSite: unknown_site, TooLarge: too_large, _UnsupportedMedia: unsupported,
+        Unavailable: unavailable,
+    }
+    for exc_type, handler in handlers.items():
+        app.add_exception_handler(exc_type, handler)
+
+
+def _openapi(app: FastAPI) -> Callable[[], dict[str, Any]]:
+    def build() -> dict[str, Any]:
+        if app.openapi_schema:
+            return app.openapi_schema
+        doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes,
+                          tags=app.openapi_tags)
+        comps = doc.setdefault("components", {}).setdefault("schemas", {})
+        req = PredictRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+        for name, sub in req.pop("$defs", {}).items():
+            comps.setdefault(name, sub)
+        comps["PredictRequest"] = req
+        rid = {"name": "X-Request-ID", "in": "header", "required": False, "schema": {"type": "string", "maxLength": 128},
+               "description": "Echoed on the response; generated when absent or not [A-Za-z0-9._:/+=@-]{1,128}."}
+        for ops in doc.get("paths", {}).values():
+            for op in ops.values():
+                op.setdefault("parameters", []).append(rid)
+        app.openapi_schema = doc
+        return doc
+
+    return build
+
+
+def create_app(settings: Settings | None = None, resources: Resources | None = None) -> FastAPI:
+    """The service app. Loads ``resources`` in its lifespan unless they are given."""
+    settings = settings or Settings()
+    state = AppState(settings=settings, metrics=ServiceMetrics())
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        res = resources if resources is not None else await asyncio.to_thread(load_resources, settings)
+        predictor = Predictor(res, settings, state.metrics)
+        predictor.start()
+        state.predictor = predictor
+
+        async def warm() -> None:
+            try:
+                took = await asyncio.to_thread(predictor.warm_up)
+            except Exception:
+                log.exception("warm-up failed; staying not ready")
+                predictor.state = "failed"
+                return
+            predictor.mark_ready()
+            state.metrics.ready.set(1 if state.readiness()[0] else 0)
+            log.info("ready", extra={"warmup_s": round(took, 3), "model": predictor.model_ref["name"],
+                                     "sha256": predictor.model.sha256, "sites": sorted(predictor.sites)})
+
+        state.warm_task = asyncio.create_task(warm())
+        try:
+            yield
+        finally:
+            state.begin_drain()
+            if not state.warm_task.done():
+                state.warm_task.cancel()
+            try:
+                await state.warm_task
+            except (asyncio.CancelledError, Exception):  # a failed warm-up was logged by the task
+                pass
+            await asyncio.to_thread(predictor.close)
+            log.info("stopped")
+
+    app = FastAPI(
+        title="mine-motion-prediction",
+        version=__version__,
+        description="Trajectory prediction for human-driven vehicles in open-pit mines: several 6-second futures with "
+        "probabilities per vehicle, optionally without futures that cross non-drivable ground. Frames: site frame "
+        "metres (+x east, +y north from the site origin) or WGS84 lon/lat; headings radians CCW from east.",
+        lifespan=lifespan,
+        openapi_tags=[{"name": "prediction"}, {"name": "model"}, {"name": "operations"}],
+    )
+    app.state.mmp = state
+    _routes(app)
+    _exception_handlers(app)
+    app.openapi = _openapi(app)  # type: ignore[method-assign]
+    app.add_middleware(EdgeMiddleware, fastapi_app=app, state=state)
+    return app

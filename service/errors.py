@@ -1,0 +1,37 @@
+"""Domain errors of the prediction path. :mod:`service.api` turns each into its HTTP response; nothing here knows HTTP."""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+class RequestInvalid(ValueError):
+    """The body breaks the schema or its meaning (→ 422).
+
+    ``errors`` are FastAPI-style entries: ``{"type", "loc": ["body", ...], "msg", "input"?}``.
+    """
+
+    def __init__(self, errors: list[dict[str, Any]]) -> None:
+        self.errors = errors
+        super().__init__("; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in errors[:5]))
+
+
+class UnknownSite(LookupError):
+    """``site_id`` names no loaded site (→ 404)."""
+
+    def __init__(self, site_id: str, loaded: list[str]) -> None:
+        self.site_id = site_id
+        self.loaded = loaded
+        super().__init__(f"unknown site_id {site_id!r}; loaded sites: {loaded}")
+
+
+class TooLarge(ValueError):
+    """The request is bigger than a configured limit (→ 413)."""
+
+
+class Unavailable(RuntimeError):
+    """The service cannot take the request now (→ 503 with Retry-After). ``reason`` is a metric label."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        self.reason = reason
+        super().__init__(message)

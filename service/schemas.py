@@ -1,0 +1,385 @@
+"""The API's pydantic models (request, response, errors, probes) and the map-file contract, plus the
+command that writes their JSON Schema files::
+
+    python -m service.schemas --out schemas/          # write
+    python -m service.schemas --out schemas/ --check  # exit 1 when the committed files drifted
+
+Frames and units (DESIGN.md §3): site frame metres (+x east, +y north from the site origin),
+WGS84 lon/lat degrees, headings radians counter-clockwise from east, seconds, m/s, m/s², rad/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.history import MAX_SPEED_MPS
+from service.maps import SITE_ID_RE
+from service.model import ModelMetadata
+from service.raster import DEFAULT_VEHICLE_SIZE_M
+
+Frame = Literal["local", "wgs84"]
+VehicleType = Literal["pickup", "dump_truck", "haul_truck", "unknown"]
+
+#: Vehicle box (length, width) in metres used when a request gives no ``length_m``/``width_m``.
+VEHICLE_SIZES_M: dict[str, tuple[float, float]] = {
+    "pickup": (5.2, 2.0),
+    "dump_truck": DEFAULT_VEHICLE_SIZE_M,
+    "haul_truck": (13.4, 6.7),
+    "unknown": DEFAULT_VEHICLE_SIZE_M,
+}
+MAX_VEHICLE_LENGTH_M = 30.0
+MAX_VEHICLE_WIDTH_M = 15.0
+
+#: Accepted ranges (422 outside). Derived accel / yaw rate are clipped to the same ranges before the model sees them.
+MAX_ABS_T_S = 1e11
+MAX_ABS_XY_M = 1e6
+MAX_ABS_HEADING_RAD = 1e6
+MAX_ABS_ACCEL_MPS2 = 100.0
+MAX_ABS_YAW_RATE_RADPS = 10.0
+
+WarningCode = Literal["outside_site_bounds", "all_modes_non_drivable", "short_history"]
+
+_T0 = 1765600000.0
+_EXAMPLE_LOCAL: dict[str, Any] = {
+    "site_id": "demo-pit",
+    "frame": "local",
+    "filter_non_drivable": True,
+    "agents": [
+        {
+            "agent_id": "haul-17",
+            "vehicle_type": "haul_truck",
+            "length_m": 13.4,
+            "width_m": 6.7,
+            "history": [
+                {"t": _T0 + 0.5 * i, "x": x, "y": y, "heading": h, "speed": 8.0, "accel": 0.0, "yaw_rate": 0.0}
+                for i, (x, y, h) in enumerate(
+                    [(-270.0, -1.69, -0.131), (-266.0, -2.22, -0.13), (-262.0, -2.74, -0.129),
+                     (-258.0, -3.26, -0.128), (-254.0, -3.77, -0.126), (-250.0, -4.27, -0.124)]
+                )
+            ],
+        }
+    ],
+}
+_EXAMPLE_WGS84: dict[str, Any] = {
+    "site_id": "demo-pit",
+    "frame": "wgs84",
+    "agents": [
+        {
+            "agent_id": "pickup-3",
+            "vehicle_type": "pickup",
+            "history": [
+                {"t": _T0 + 0.5 * i, "lon": lon, "lat": lat, "heading": -0.124, "speed": 8.0}
+                for i, (lon, lat) in enumerate(
+                    [(117.7022289, 29.00498469), (117.70226995, 29.00497995), (117.70231101, 29.00497524),
+                     (117.70235206, 29.00497058), (117.70239311, 29.00496598), (117.70243417, 29.00496145)]
+                )
+            ],
+        }
+    ],
+}
+EXAMPLES: dict[str, dict[str, Any]] = {"local": _EXAMPLE_LOCAL, "wgs84": _EXAMPLE_WGS84}
+
+_STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
+
+
+# ----------------------------------------------------------------------------- request
+
+
+class State(BaseModel):
+    """One observed state of a vehicle. Exactly one position pair: ``x``/``y`` (frame 'local') or ``lon``/``lat`` ('wgs84')."""
+
+    model_config = _STRICT
+
+    t: float = Field(ge=-MAX_ABS_T_S, le=MAX_ABS_T_S,
+                     description="Time of the state, seconds (any epoch, e.g. Unix time). Strictly increasing along the history.")
+    x: float | None = Field(default=None, ge=-MAX_ABS_XY_M, le=MAX_ABS_XY_M, description="Site frame, metres east of the site origin. Required with frame 'local', absent with 'wgs84'.")
+    y: float | None = Field(default=None, ge=-MAX_ABS_XY_M, le=MAX_ABS_XY_M, description="Site frame, metres north of the site origin. Required with frame 'local', absent with 'wgs84'.")
+    lon: float | None = Field(default=None, ge=-180.0, le=180.0, description="WGS84 longitude, degrees. Required with frame 'wgs84', absent with 'local'.")
+    lat: float | None = Field(default=None, ge=-90.0, le=90.0, description="WGS84 latitude, degrees. Required with frame 'wgs84', absent with 'local'.")
+    heading: float = Field(ge=-MAX_ABS_HEADING_RAD, le=MAX_ABS_HEADING_RAD, description="Heading, radians counter-clockwise from east (site +x for 'local', true east for 'wgs84').")
+    speed: float = Field(ge=0.0, le=MAX_SPEED_MPS, description=f"Speed over ground, m/s (0 to {MAX_SPEED_MPS:g}).")
+    accel: float | None = Field(default=None, ge=-MAX_ABS_ACCEL_MPS2, le=MAX_ABS_ACCEL_MPS2,
+                                description="Longitudinal acceleration, m/s². Derived from speeds when absent.")
+    yaw_rate: float | None = Field(default=None, ge=-MAX_ABS_YAW_RATE_RADPS, le=MAX_ABS_YAW_RATE_RADPS,
+                                   description="Yaw rate, rad/s counter-clockwise. Derived from headings when absent.")
+
+
+class Agent(BaseModel):
+    """One human-driven vehicle to predict."""
+
+    model_config = _STRICT
+
+    agent_id: str = Field(min_length=1, max_length=128, description="Client's id of the vehicle; unique within the request.")
+    vehicle_type: VehicleType | None = Field(default=None,
+        description="Sets the default box: pickup 5.2 x 2.0 m, dump_truck 9.0 x 4.0 m, haul_truck 13.4 x 6.7 m; "
+        "'unknown' or absent: 9.0 x 4.0 m (dump truck). Any other string is refused (422).",
+    )
+    length_m: float | None = Field(default=None, gt=0.0, le=MAX_VEHICLE_LENGTH_M, description="Vehicle length, metres (overrides the type's default).")
+    width_m: float | None = Field(default=None, gt=0.0, le=MAX_VEHICLE_WIDTH_M, description="Vehicle width, metres (overrides the type's default).")
+    history: list[State] = Field(
+        min_length=1,
+        description="Recent states, oldest first, at any rate (resampled to the model's grid); times strictly increasing, "
+        "gaps at most MMP_MAX_HISTORY_GAP_S (default 2 s), at most MMP_MAX_HISTORY_STATES states (default 1000), else 422.",
+    )
+
+
+class PredictRequest(BaseModel):
+    """Body of ``POST /predict`` and ``POST /v1/render``."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False,
+                              json_schema_extra={"examples": [_EXAMPLE_LOCAL, _EXAMPLE_WGS84]})
+
+    site_id: str | None = Field(default=None, max_length=64, description="Site of the agents; may be omitted when exactly one site is loaded (GET /v1/sites).")
+    frame: Frame = Field(default="local", description="'local': positions are site-frame x/y metres; 'wgs84': lon/lat degrees. Answers use the same frame.")
+    filter_non_drivable: bool = Field(default=True, description="Zero the probability of modes whose path crosses non-drivable ground and renormalise the rest."
+    )
+    agents: list[Agent] = Field(
+        min_length=1, description="Vehicles to predict, at most MMP_MAX_AGENTS_PER_REQUEST (default 256; 413 above). /v1/render takes exactly one."
+    )
+
+
+# ----------------------------------------------------------------------------- response
+
+
+class ModelRef(BaseModel):
+    """The model that answered."""
+
+    name: str = Field(description="Model name from its metadata.")
+    version: str = Field(description="Model version from its metadata.")
+    sha256: str = Field(description="SHA-256 of the model file, hex.")
+    modes: int = Field(description="Futures predicted per agent.")
+    horizon_s: float = Field(description="How far ahead the futures reach, seconds.")
+    step_s: float = Field(description="Spacing of trajectory points, seconds.")
+
+
+class LocalPoint(BaseModel):
+    """A predicted position in the site frame (answers to frame 'local')."""
+
+    t: float = Field(description="Time, seconds, same epoch as the request: newest state's t + k·step_s, k = 1..H.")
+    x: float = Field(description="Site frame, metres east of the origin.")
+    y: float = Field(description="Site frame, metres north of the origin.")
+
+
+class Wgs84Point(BaseModel):
+    """A predicted position in WGS84 (answers to frame 'wgs84')."""
+
+    t: float = Field(description="Time, seconds, same epoch as the request: newest state's t + k·step_s, k = 1..H.")
+    lon: float = Field(description="Longitude, degrees.")
+    lat: float = Field(description="Latitude, degrees.")
+
+
+class Mode(BaseModel):
+    """One predicted future."""
+
+    probability: float = Field(description="Probability after the drivable filter (equals raw_probability when the filter is off or every mode failed).")
+    raw_probability: float = Field(description="The model's probability before the filter.")
+    drivable: bool = Field(description="Whether the path stays on drivable ground (always checked; only zeroes the probability when filter_non_drivable).")
+    trajectory: list[LocalPoint] | list[Wgs84Point] = Field(description="One point per model step after the newest state, in the request's frame.")
+
+
+class PredictionWarning(BaseModel):
+    """Something the client should know about one agent's prediction."""
+
+    code: WarningCode = Field(description="'outside_site_bounds': the newest position lies outside the site's drivable bounding box; "
+                              "'all_modes_non_drivable': every mode failed the filter, raw probabilities kept; "
+                              "'short_history': fewer states than the model's history grid.")
+    message: str = Field(description="Human-readable detail.")
+
+
+class AgentPrediction(BaseModel):
+    """The futures of one agent."""
+
+    agent_id: str = Field(description="As in the request.")
+    modes: list[Mode] = Field(description="Sorted by probability, descending; probabilities sum to 1.")
+    warnings: list[PredictionWarning] = Field(description="Empty when all is well.")
+
+
+class PredictResponse(BaseModel):
+    """Answer of ``POST /predict``: predictions in request order."""
+
+    site_id: str = Field(description="The site used.")
+    frame: Frame = Field(description="Frame of the trajectory points (the request's).")
+    model: ModelRef
+    predictions: list[AgentPrediction]
+
+
+# ----------------------------------------------------------------------------- errors and probes
+
+
+class ErrorDetail(BaseModel):
+    """One validation problem (FastAPI's format)."""
+
+    type: str = Field(description="Machine-readable kind, e.g. 'missing', 'finite_number', 'history'.")
+    loc: list[str | int] = Field(description="Path to the bad value, e.g. ['body', 'agents', 0, 'history', 3, 't'].")
+    msg: str = Field(description="What is wrong, echoing the bad value.")
+    input: Any = Field(default=None, description="The offending value when it is a scalar.")
+
+
+class ValidationErrorResponse(BaseModel):
+    """422: the body breaks the schema or its meaning."""
+
+    detail: list[ErrorDetail]
+
+
+class ErrorResponse(BaseModel):
+    """Any other error (404, 413, 415, 500, 503)."""
+
+    detail: str = Field(description="What went wrong.")
+    reason: str | None = Field(default=None, description="503 only: 'not_ready', 'queue_full' or 'stopping'.")
+    loaded_sites: list[str] | None = Field(default=None, description="404 only: the site ids that are loaded.")
+    request_id: str | None = Field(default=None, description="The request's X-Request-ID.")
+
+
+class LiveResponse(BaseModel):
+    status: Literal["alive"] = "alive"
+
+
+class ReadyResponse(BaseModel):
+    status: Literal["ready", "not_ready"]
+    reason: str | None = Field(default=None, description="Why not ready: 'starting', 'warming_up', 'draining' or a load failure.")
+
+
+class Origin(BaseModel):
+    lon: float = Field(description="Site origin longitude, degrees.")
+    lat: float = Field(description="Site origin latitude, degrees.")
+
+
+class SiteSummary(BaseModel):
+    """One loaded site."""
+
+    id: str
+    name: str
+    origin: Origin
+    drive_side: Literal["right", "left"]
+    bounds_m: list[float] = Field(description="Bounding box of the drivable area, site frame metres: [min_x, min_y, max_x, max_y].")
+    drivable_area_m2: float = Field(description="Drivable area, square metres.")
+
+
+class SitesResponse(BaseModel):
+    sites: list[SiteSummary]
+
+
+class RuntimeInfo(BaseModel):
+    onnxruntime: str
+    providers: list[str]
+    intra_op_threads: int
+    inter_op_threads: int
+
+
+class ModelDescription(ModelMetadata):
+    """``GET /v1/model``: the file's identity, its whole metadata (incl. evaluation figures) and runtime settings."""
+
+    file: str = Field(description="File name of the model.")
+    sha256: str = Field(description="SHA-256 of the file, hex.")
+    size_bytes: int = Field(description="File size, bytes.")
+    runtime: RuntimeInfo
+
+
+# ----------------------------------------------------------------------------- map file (DESIGN.md §4)
+
+Position = Annotated[list[float], Field(min_length=2, max_length=3, description="[lon, lat] degrees (an altitude is ignored).")]
+LinearRing = Annotated[list[Position], Field(min_length=4, description="Closed ring: first position == last.")]
+
+
+class PolygonGeometry(BaseModel):
+    type: Literal["Polygon"]
+    coordinates: list[LinearRing] = Field(min_length=1, description="Exterior ring, then holes.")
+
+
+class MultiPolygonGeometry(BaseModel):
+    type: Literal["MultiPolygon"]
+    coordinates: list[Annotated[list[LinearRing], Field(min_length=1)]] = Field(min_length=1)
+
+
+class FeatureProperties(BaseModel):
+    model_config = ConfigDict(extra="allow", populate_by_name=True)
+
+    class_: Literal["drivable", "non_drivable"] = Field(
+        alias="class", description="Drivable ground = union of 'drivable' minus union of 'non_drivable' (berms, islands, stockpiles)."
+    )
+    name: str | None = None
+
+
+class MapFeature(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    type: Literal["Feature"]
+    properties: FeatureProperties
+    geometry: PolygonGeometry | MultiPolygonGeometry = Field(discriminator="type")
+
+
+class MapOrigin(BaseModel):
+    lon: float = Field(ge=-180.0, le=180.0, description="Origin of the site frame, longitude degrees.")
+    lat: float = Field(ge=-90.0, le=90.0, description="Origin of the site frame, latitude degrees.")
+
+
+class MapSite(BaseModel):
+    id: str = Field(pattern=SITE_ID_RE.pattern, description="Site id (letters, digits, '_', '.', '-'; at most 64).")
+    name: str | None = Field(default=None, description="Display name (defaults to the id).")
+    origin: MapOrigin
+    drive_side: Literal["right", "left"] = "right"
+
+
+class SiteMapFile(BaseModel):
+    """``maps/<site_id>.geojson``: a GeoJSON FeatureCollection (RFC 7946, lon/lat) with the foreign member ``site``.
+
+    Loading still goes through :func:`service.maps.load_site_map`, which also checks rings, validity and areas.
+    """
+
+    model_config = ConfigDict(extra="allow")
+
+    type: Literal["FeatureCollection"]
+    site: MapSite
+    features: list[MapFeature] = Field(min_length=1)
+
+
+# ----------------------------------------------------------------------------- schema files
+
+SCHEMA_FILES: dict[str, tuple[type[BaseModel], Literal["validation", "serialization"]]] = {
+    "predict_request.schema.json": (PredictRequest, "validation"),
+    "predict_response.schema.json": (PredictResponse, "serialization"),
+    "site_map.schema.json": (SiteMapFile, "validation"),
+}
+
+
+def schema_documents() -> dict[str, str]:
+    """File name → JSON text of each schema, as committed in ``schemas/``."""
+    out: dict[str, str] = {}
+    for fname, (model, mode) in SCHEMA_FILES.items():
+        doc = model.model_json_schema(mode=mode, by_alias=True)
+        doc = {"$schema": "https://json-schema.org/draft/2020-12/schema", "$id": fname, **doc}
+        out[fname] = json.dumps(doc, indent=2, sort_keys=True, ensure_ascii=False) + "\n"
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m service.schemas", description="Write the JSON Schema files of the API and map format.")
+    ap.add_argument("--out", default="schemas", help="folder to write (default %(default)s)")
+    ap.add_argument("--check", action="store_true", help="do not write; exit 1 when a file differs")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    drift = []
+    for fname, text in schema_documents().items():
+        path = out / fname
+        if args.check:
+            if not path.is_file() or path.read_text(encoding="utf-8") != text:
+                drift.append(str(path))
+            continue
+        out.mkdir(parents=True, exist_ok=True)
+        path.write_text(text, encoding="utf-8")
+        print(f"wrote {path}")
+    if drift:
+        print(f"schema files out of date: {', '.join(drift)}; run python -m service.schemas --out {out}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,101 @@
+"""Service settings: one pydantic-settings class read from the environment (prefix ``MMP_``).
+
+Every field below is an environment variable ``MMP_<FIELD NAME IN CAPITALS>``, e.g.
+``MMP_MODEL_PATH=/models/m5.onnx MMP_PORT=8080 python -m service``. Relative paths are
+taken from the working directory (the README's serve command runs from the repository
+root). The README's "Service" section has the same table.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+LogLevel = Literal["debug", "info", "warning", "error"]
+
+
+class Settings(BaseSettings):
+    """All knobs of the running service. Units are in the names (``_ms``, ``_s``, ``_bytes``, ``_m``)."""
+
+    model_config = SettingsConfigDict(env_prefix="MMP_", case_sensitive=False, extra="ignore", frozen=True)
+
+    # ---- what to serve
+    model_path: Path = Field(default=Path("models/default.onnx"), description="The ONNX model file (with its mmp_metadata).")
+    maps_dir: Path = Field(default=Path("maps"), description="Folder of <site_id>.geojson site maps; every file is loaded.")
+
+    # ---- HTTP
+    host: str = Field(default="127.0.0.1", description="Address to bind; 0.0.0.0 inside a container.")
+    port: int = Field(default=8000, ge=1, le=65535, description="TCP port.")
+    log_level: LogLevel = Field(default="info", description="Log level of the JSON log lines.")
+    access_log: bool = Field(default=True, description="One JSON log line per request.")
+
+    # ---- onnxruntime and threads
+    ort_intra_op_threads: int = Field(
+        default=1, ge=1, le=64,
+        description="onnxruntime intra-op threads (it ignores container CPU limits: set it explicitly).",
+    )
+    prepare_threads: int = Field(
+        default=2, ge=1, le=64,
+        description="Worker threads that parse, validate, rasterize, filter and serialize requests.",
+    )
+    inline_max_agents: int = Field(
+        default=2, ge=0, le=64,
+        description="Requests with at most this many agents (and a body up to 16 KiB) are prepared and serialized on "
+        "the event loop (well under a millisecond), saving two thread hops; 0 sends every request to the worker threads.",
+    )
+
+    # ---- micro-batching and load shedding
+    max_batch_agents: int = Field(default=64, ge=1, le=4096, description="Most agents in one onnxruntime call.")
+    max_wait_ms: float = Field(
+        default=2.0, ge=0.0, le=100.0,
+        description="Longest a queued batch waits for more agents; it waits only while other admitted requests "
+        "are still being prepared.",
+    )
+    max_queue_agents: int = Field(
+        default=1024, ge=1, le=1_000_000,
+        description="Agents admitted (being prepared or queued for inference) before new requests are shed with 503.",
+    )
+    retry_after_s: int = Field(default=1, ge=0, le=3600, description="Retry-After header value on 503 responses, seconds.")
+
+    # ---- request limits
+    max_body_bytes: int = Field(default=1 << 20, ge=1024, le=1 << 30, description="Largest request body (413 above), bytes.")
+    max_agents_per_request: int = Field(default=256, ge=1, le=100_000, description="Most agents in one request (413 above).")
+    max_history_states: int = Field(default=1000, ge=1, le=100_000, description="Most states in one agent's history (422 above).")
+    max_history_gap_s: float = Field(
+        default=2.0, gt=0.0, le=3600.0, description="Widest allowed gap between history states, s (422 above)."
+    )
+    bounds_margin_m: float = Field(
+        default=0.0, ge=0.0, le=10_000.0,
+        description="An agent farther than this outside the bounding box of the site's drivable area gets an "
+        "'outside_site_bounds' warning, m.",
+    )
+
+    # ---- lifecycle
+    warmup_runs: int = Field(
+        default=3, ge=0, le=1000, description="Warm-up inferences (at batch 1 and at the max batch) before readiness."
+    )
+    drain_delay_s: float = Field(
+        default=2.0, ge=0.0, le=300.0,
+        description="After SIGTERM: readiness answers 503 'draining' for this long while requests are still served, "
+        "then the server stops accepting.",
+    )
+    graceful_timeout_s: int = Field(
+        default=5, ge=0, le=3600,
+        description="Then: how long in-flight requests may take to finish before they are cancelled, s.",
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "Settings":
+        if self.max_queue_agents < self.max_agents_per_request:
+            raise ValueError(
+                f"max_queue_agents ({self.max_queue_agents}) must be >= max_agents_per_request ({self.max_agents_per_request}), "
+                "or a full-size request could never be admitted"
+            )
+        return self
+
+    @property
+    def max_wait_s(self) -> float:
+        return self.max_wait_ms / 1000.0

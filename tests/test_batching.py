@@ -1,0 +1,152 @@
+"""The micro-batcher: coalescing, limits, shedding, failures, no idle wait."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from service.batching import MicroBatcher, Ticket
+from service.errors import Unavailable
+
+
+class FakeModel:
+    """Echoes each agent's id (raster[0,0,0]) into its outputs; records batch sizes; optionally slow or failing."""
+
+    def __init__(self, delay_s: float = 0.0, fail: bool = False) -> None:
+        self.calls: list[int] = []
+        self.delay_s = delay_s
+        self.fail = fail
+        self.threads: set[str] = set()
+
+    def __call__(self, raster: np.ndarray, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        self.calls.append(int(raster.shape[0]))
+        self.threads.add(threading.current_thread().name)
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        if self.fail:
+            raise RuntimeError("boom")
+        ids = raster[:, 0, 0, 0].astype(np.float32)
+        traj = np.broadcast_to(ids[:, None, None, None], (len(ids), 2, 3, 2)).copy()
+        probs = np.tile(np.array([[0.5, 0.5]], dtype=np.float32), (len(ids), 1))
+        return traj, probs
+
+
+def _arrays(ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    raster = np.zeros((len(ids), 4, 4, 3), dtype=np.uint8)
+    raster[:, 0, 0, 0] = ids
+    return raster, np.zeros((len(ids), 3), dtype=np.float32)
+
+
+def _batcher(model: FakeModel, **kw: float) -> MicroBatcher:
+    args = {"max_batch": 8, "max_wait_s": 0.05, "max_queue_agents": 64, **kw}
+    b = MicroBatcher(model, max_batch=int(args["max_batch"]), max_wait_s=float(args["max_wait_s"]),
+                     max_queue_agents=int(args["max_queue_agents"]))
+    b.start()
+    return b
+
+
+def test_coalesces_and_routes_results() -> None:
+    model = FakeModel(delay_s=0.01)
+    b = _batcher(model)
+
+    async def main() -> list[float]:
+        tickets = [b.admit(1) for _ in range(6)]  # all admitted first: the worker waits for the pending ones
+
+        async def one(i: int) -> float:
+            await asyncio.sleep(0.001 * i)
+            out = await b.infer(tickets[i], *_arrays([i + 1]))
+            assert out.trajectories.shape == (1, 2, 3, 2)
+            return float(out.trajectories[0, 0, 0, 0])
+
+        return list(await asyncio.gather(*(one(i) for i in range(6))))
+
+    try:
+        assert asyncio.run(main()) == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+        assert sum(model.calls) == 6 and len(model.calls) < 6, model.calls
+        assert model.threads == {"mmp-infer"}
+    finally:
+        b.stop()
+
+
+def test_respects_max_batch_and_never_splits() -> None:
+    model = FakeModel(delay_s=0.005)
+    b = _batcher(model, max_batch=4)
+
+    async def main() -> None:
+        tickets = [b.admit(n) for n in (3, 3, 3, 6)]
+        outs = await asyncio.gather(*(b.infer(t, *_arrays([10 * k + j for j in range(t.agents)]))
+                                      for k, t in enumerate(tickets)))
+        for k, out in enumerate(outs):
+            assert out.trajectories[:, 0, 0, 0].tolist() == [10 * k + j for j in range(tickets[k].agents)]
+
+    try:
+        asyncio.run(main())
+        assert sorted(model.calls) == [3, 3, 3, 6], model.calls  # 3+3 > 4; the 6-agent request runs alone, whole
+    finally:
+        b.stop()
+
+
+def test_no_wait_when_nothing_else_is_coming() -> None:
+    model = FakeModel()
+    b = _batcher(model, max_wait_s=2.0)
+
+    async def main() -> float:
+        t0 = time.perf_counter()
+        out = await b.infer(b.admit(1), *_arrays([7]))
+        assert out.batch_agents == 1 and out.queue_s < 1.0
+        return time.perf_counter() - t0
+
+    try:
+        assert asyncio.run(main()) < 1.0
+    finally:
+        b.stop()
+
+
+def test_queue_bound_sheds_and_release_frees() -> None:
+    b = _batcher(FakeModel(), max_queue_agents=10)
+    try:
+        t = b.admit(8)
+        with pytest.raises(Unavailable) as info:
+            b.admit(3)
+        assert info.value.reason == "queue_full"
+        b.admit(2)  # exactly at the bound is fine
+        with pytest.raises(Unavailable):
+            b.check_capacity()
+        b.release(t)
+        b.release(t)  # idempotent
+        assert b.admitted_agents == 2
+        b.check_capacity()
+    finally:
+        b.stop()
+
+
+def test_failure_reaches_every_waiter() -> None:
+    b = _batcher(FakeModel(fail=True))
+
+    async def main() -> list[BaseException | object]:
+        tickets = [b.admit(1), b.admit(1)]
+        return list(await asyncio.gather(*(b.infer(t, *_arrays([1])) for t in tickets), return_exceptions=True))
+
+    try:
+        results = asyncio.run(main())
+        assert all(isinstance(r, RuntimeError) for r in results)
+        assert b.admitted_agents == 0
+    finally:
+        b.stop()
+
+
+def test_stop_refuses_new_work() -> None:
+    b = _batcher(FakeModel())
+    b.stop()
+    with pytest.raises(Unavailable):
+        b.admit(1)
+
+    async def main() -> None:
+        await b.infer(Ticket(1), *_arrays([1]))
+
+    with pytest.raises(Unavailable):
+        asyncio.run(main())
