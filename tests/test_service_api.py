@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import math
 from collections.abc import Iterator
 from pathlib import Path
@@ -37,16 +38,24 @@ def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def client(model_path: Path) -> Iterator[AppClient]:
-    c = AppClient(create_app(Settings(model_path=model_path, maps_dir=REPO / "maps", access_log=False, warmup_runs=1)))
+def one_site_maps(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A maps folder with only the hand-made demo site (the repo's maps/ holds several)."""
+    d = tmp_path_factory.mktemp("maps")
+    shutil.copy(REPO / "maps" / "demo-pit.geojson", d / "demo-pit.geojson")
+    return d
+
+
+@pytest.fixture(scope="module")
+def client(model_path: Path, one_site_maps: Path) -> Iterator[AppClient]:
+    c = AppClient(create_app(Settings(model_path=model_path, maps_dir=one_site_maps, access_log=False, warmup_runs=1)))
     yield c
     c.close()
 
 
 @pytest.fixture(scope="module")
-def small(model_path: Path) -> Iterator[AppClient]:
+def small(model_path: Path, one_site_maps: Path) -> Iterator[AppClient]:
     """An app with tiny limits."""
-    s = Settings(model_path=model_path, maps_dir=REPO / "maps", access_log=False, warmup_runs=1, max_body_bytes=4096,
+    s = Settings(model_path=model_path, maps_dir=one_site_maps, access_log=False, warmup_runs=1, max_body_bytes=4096,
                  max_agents_per_request=2, max_queue_agents=4, max_history_states=10)
     c = AppClient(create_app(s))
     yield c
@@ -364,6 +373,18 @@ def test_model_and_sites(client: AppClient) -> None:
     assert [s["id"] for s in sites] == ["demo-pit"]
     s = sites[0]
     assert s["origin"] == {"lon": 117.705, "lat": 29.005} and s["drive_side"] == "right" and len(s["bounds_m"]) == 4
+
+
+def test_repo_maps_several_sites_need_site_id(model_path: Path) -> None:
+    c = AppClient(create_app(Settings(model_path=model_path, maps_dir=REPO / "maps", access_log=False, warmup_runs=1)))
+    try:
+        ids = [s["id"] for s in c.get("/v1/sites").json()["sites"]]
+        assert ids == ["demo-pit", "pit-000-001", "pit-000-015"]
+        r = c.post("/predict", json.dumps({"agents": [road_agent("a", 0.0)]}).encode())
+        assert r.status_code == 422 and "site_id" in json.dumps(r.json())
+        assert c.post("/predict", body([road_agent("a", 0.0)])).status_code == 200
+    finally:
+        c.close()
 
 
 def test_render_png(client: AppClient) -> None:

@@ -97,7 +97,7 @@ def test_every_endpoint(server: Server) -> None:
     assert h.get("/health/ready").json() == {"status": "ready", "reason": None}
     m = h.get("/v1/model").json()
     assert m["name"] == "fixture-cv" and len(m["sha256"]) == 64
-    assert [s["id"] for s in h.get("/v1/sites").json()["sites"]] == ["demo-pit"]
+    assert [s["id"] for s in h.get("/v1/sites").json()["sites"]] == ["demo-pit", "pit-000-001", "pit-000-015"]
     r = server.post("/predict", body([road_agent("a", 0.0)]), headers={**JSON, "x-request-id": "e2e-1"})
     assert r.status_code == 200 and r.headers["x-request-id"] == "e2e-1"
     PredictResponse.model_validate(r.json())
