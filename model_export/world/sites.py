@@ -50,6 +50,7 @@ from shapely.geometry.polygon import orient
 
 from model_export.world.roadnet import PAD_KINDS, Edge, Node, NodeKind, RoadNetwork, Site
 from service.geometry import SiteProjection
+from service.maps import iter_polygons
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -210,15 +211,7 @@ def _periodic_noise(rng: np.random.Generator, theta: FloatArray, perim_m: float,
     return v / float(amp.sum())
 
 
-def _polygonal(g: BaseGeometry) -> list[Polygon]:
-    if isinstance(g, Polygon):
-        return [] if g.is_empty else [g]
-    if hasattr(g, "geoms"):
-        out: list[Polygon] = []
-        for p in g.geoms:
-            out.extend(_polygonal(p))
-        return out
-    return []
+_polygonal = iter_polygons  # the one polygon walker, shared with the map loader
 
 
 def _valid(g: BaseGeometry) -> BaseGeometry:
