@@ -7,16 +7,20 @@ SIGTERM (or Ctrl+C): readiness answers 503 ``draining`` for ``MMP_DRAIN_DELAY_S`
 requests are still served (load balancers take the instance out), then the server stops
 accepting, in-flight requests get ``MMP_GRACEFUL_TIMEOUT_S`` to finish, and the process exits 0.
 A second signal skips the drain delay.
+
+SIGHUP reloads the maps folder without a restart (as ``POST /admin/reload-maps`` does): all files
+or none, a bad file is logged and the maps already loaded keep serving.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import logging
 import signal
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from types import FrameType
 
 import uvicorn
@@ -32,12 +36,28 @@ log = logging.getLogger("service")
 class DrainingServer(uvicorn.Server):
     """uvicorn's server with a drain phase before its graceful shutdown, exiting 0 after a signal."""
 
-    def __init__(self, config: uvicorn.Config, on_drain: Callable[[], None], drain_delay_s: float) -> None:
+    def __init__(self, config: uvicorn.Config, on_drain: Callable[[], None], drain_delay_s: float,
+                 on_reload: Callable[[], Awaitable[object]] | None = None) -> None:
         super().__init__(config)
         self._on_drain = on_drain
         self._drain_delay_s = drain_delay_s
         self._drain_requested = False
         self._drain_deadline: float | None = None
+        self._on_reload = on_reload
+        self._reload_requested = False
+        self._tasks: set[asyncio.Task[object]] = set()
+
+    def request_reload(self, sig: int, frame: FrameType | None) -> None:
+        """SIGHUP handler: only a flag (``on_tick`` starts the reload on the event loop)."""
+        self._reload_requested = True
+
+    async def _reload(self) -> object:
+        assert self._on_reload is not None
+        try:
+            return await self._on_reload()
+        except Exception as exc:  # logged by the reload itself; a signal has no one to answer
+            log.debug("reload on SIGHUP did not apply", extra={"error": str(exc)})
+            return None
 
     def handle_exit(self, sig: int, frame: FrameType | None) -> None:
         # A signal handler: only set flags here (on_tick, on the event loop, does the rest).
@@ -49,6 +69,11 @@ class DrainingServer(uvicorn.Server):
         self.should_exit = True
 
     async def on_tick(self, counter: int) -> bool:
+        if self._reload_requested and self._on_reload is not None:
+            self._reload_requested = False
+            task: asyncio.Task[object] = asyncio.create_task(self._reload())
+            self._tasks.add(task)
+            task.add_done_callback(self._tasks.discard)
         if self._drain_requested and self._drain_deadline is None:
             self._drain_deadline = time.monotonic() + self._drain_delay_s
             self._on_drain()
@@ -106,7 +131,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         timeout_graceful_shutdown=settings.graceful_timeout_s,
         server_header=False,
     )
-    server = DrainingServer(config, on_drain=app.state.mmp.begin_drain, drain_delay_s=settings.drain_delay_s)
+    state = app.state.mmp
+    server = DrainingServer(config, on_drain=state.begin_drain, drain_delay_s=settings.drain_delay_s,
+                            on_reload=lambda: state.reload_maps("SIGHUP"))
+    if hasattr(signal, "SIGHUP"):
+        signal.signal(signal.SIGHUP, server.request_reload)
     server.run()
     return 0 if server.started else 1
 

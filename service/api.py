@@ -9,12 +9,17 @@ Status codes: 200; 404 unknown ``site_id``; 413 body over ``MMP_MAX_BODY_BYTES``
 Content-Length or while counting the streamed bytes, before any parsing) or more agents than
 ``MMP_MAX_AGENTS_PER_REQUEST``; 415 a body that is not ``application/json``; 422 schema and
 meaning errors (FastAPI's ``detail`` list); 503 + ``Retry-After`` when not ready or overloaded.
+401 + ``WWW-Authenticate: Bearer`` when ``MMP_API_TOKEN`` is set and the token is missing or wrong (``/predict``,
+``/v1/render``, ``/admin/*``; probes, ``/metrics``, ``/v1/model``, ``/v1/sites`` stay open); 403 admin calls while
+no token is set; 409 a map reload that found a bad file (the loaded maps keep serving).
 A 500 means a fault of the service, never of the request.
 """
 
 from __future__ import annotations
 
 import asyncio
+import hashlib
+import hmac
 import json
 import logging
 import re
@@ -32,7 +37,8 @@ from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import __version__
-from service.errors import RequestInvalid, TooLarge, Unavailable, UnknownSite
+from service.errors import Forbidden, ReloadFailed, RequestInvalid, TooLarge, Unauthorized, Unavailable, UnknownSite
+from service.maps import MapError, load_maps_dir
 from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from service.metrics import ServiceMetrics
 from service.predictor import Predictor, Resources, load_resources
@@ -66,6 +72,8 @@ class AppState:
     predictor: Predictor | None = None
     draining: bool = False
     warm_task: asyncio.Task[None] | None = field(default=None, repr=False)
+    reload_lock: asyncio.Lock = field(default_factory=asyncio.Lock, repr=False)
+    last_reload: dict[str, Any] | None = None
 
     def begin_drain(self) -> None:
         """Readiness turns 503 'draining'; requests are still served until the server stops accepting."""
@@ -73,6 +81,36 @@ class AppState:
         if self.predictor is not None:
             self.predictor.drain()
         self.metrics.ready.set(0)
+
+    async def reload_maps(self, trigger: str) -> dict[str, Any]:
+        """Reload every map of ``MMP_MAPS_DIR`` off the event loop and swap them in at once.
+
+        All or nothing: one bad file raises :class:`ReloadFailed` naming it and the maps already loaded keep serving.
+        Requests prepared before the swap finish on the maps they started with.
+        """
+        predictor = self.predictor
+        if predictor is None:
+            raise Unavailable("not_ready", "the model and maps are still loading")
+        async with self.reload_lock:
+            t0 = time.perf_counter()
+            try:
+                sites = await asyncio.to_thread(load_maps_dir, self.settings.maps_dir)
+            except (MapError, OSError) as exc:
+                self.metrics.map_reloads.inc(result="failed")
+                self.last_reload = {"status": "failed", "trigger": trigger, "error": str(exc),
+                                    "sites": sorted(predictor.sites)}
+                log.error("map reload failed; the loaded maps keep serving",
+                          extra={"trigger": trigger, "error": str(exc), "sites": sorted(predictor.sites)})
+                raise ReloadFailed(f"map reload failed, the loaded maps keep serving: {exc}") from None
+            old = sorted(predictor.sites)
+            predictor.replace_sites(sites)
+            took = time.perf_counter() - t0
+            self.metrics.map_reloads.inc(result="ok")
+            self.last_reload = {"status": "reloaded", "trigger": trigger, "sites": sorted(sites),
+                                "took_s": round(took, 3)}
+            log.info("maps reloaded", extra={"trigger": trigger, "sites": sorted(sites), "previous_sites": old,
+                                             "took_s": round(took, 3)})
+            return self.last_reload
 
     def readiness(self) -> tuple[bool, str]:
         if self.draining:
@@ -227,6 +265,28 @@ async def get_predictor(request: Request) -> Predictor:
 PredictorDep = Annotated[Predictor, Depends(get_predictor)]
 
 
+def _token_digest(value: str) -> bytes:
+    return hashlib.sha256(value.encode("utf-8", "surrogateescape")).digest()
+
+
+async def require_token(request: Request) -> None:
+    """With ``MMP_API_TOKEN`` set: 401 unless ``Authorization: Bearer <token>`` (digests compared in constant time)."""
+    token = _state(request).settings.api_token
+    if token is None:
+        return
+    scheme, _, given = request.headers.get("authorization", "").partition(" ")
+    ok = hmac.compare_digest(_token_digest(given.strip()), _token_digest(token.get_secret_value()))
+    if not (ok and scheme.lower() == "bearer"):
+        raise Unauthorized("missing or wrong bearer token (send 'Authorization: Bearer <MMP_API_TOKEN>')")
+
+
+async def require_admin(request: Request) -> None:
+    """Admin calls need a configured token (403 when ``MMP_API_TOKEN`` is unset) and that token (401)."""
+    if _state(request).settings.api_token is None:
+        raise Forbidden("admin calls are disabled: set MMP_API_TOKEN to enable them (or send SIGHUP to reload maps)")
+    await require_token(request)
+
+
 def _require_json(request: Request) -> None:
     ctype = request.headers.get("content-type", "")
     media = ctype.split(";", 1)[0].strip().lower()
@@ -245,7 +305,12 @@ _503 = {
     "description": "Not ready (starting, warming up) or overloaded (queue full); retry after Retry-After seconds.",
     "headers": {"Retry-After": {"description": "Seconds to wait before retrying.", "schema": {"type": "integer"}}},
 }
+_401 = {
+    "model": ErrorResponse, "description": "MMP_API_TOKEN is set and the bearer token is missing or wrong.",
+    "headers": {"WWW-Authenticate": {"description": "Bearer", "schema": {"type": "string"}}},
+}
 _PREDICT_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: _401,
     404: {"model": ErrorResponse, "description": "Unknown site_id; `loaded_sites` lists the loaded ones."},
     413: {"model": ErrorResponse, "description": "Body over MMP_MAX_BODY_BYTES, or more agents than MMP_MAX_AGENTS_PER_REQUEST."},
     415: {"model": ErrorResponse, "description": "The body is not application/json."},
@@ -275,6 +340,7 @@ def _routes(app: FastAPI) -> None:
         responses={200: {"model": PredictResponse, "description": "Predictions in request order."}, **_PREDICT_ERRORS},
         openapi_extra=_REQUEST_BODY,
         tags=["prediction"],
+        dependencies=[Depends(require_token)],
     )
     async def predict(request: Request, predictor: PredictorDep) -> Response:
         """Modes sorted by probability (descending, summing to 1), trajectory points in the request's frame.
@@ -294,6 +360,7 @@ def _routes(app: FastAPI) -> None:
         responses={200: {"content": {"image/png": {}}, "description": "RGB PNG, 4x the raster size."}, **_PREDICT_ERRORS},
         openapi_extra=_REQUEST_BODY,
         tags=["prediction"],
+        dependencies=[Depends(require_token)],
     )
     async def render(request: Request, predictor: PredictorDep) -> Response:
         """The same body as `/predict` with exactly one agent. Modes are shaded by probability (darkest = likeliest);
@@ -343,6 +410,23 @@ def _routes(app: FastAPI) -> None:
     async def sites(predictor: PredictorDep) -> JSONResponse:
         return JSONResponse({"sites": [s.summary() for s in predictor.sites.values()]})
 
+    @app.post(
+        "/admin/reload-maps", tags=["operations"], summary="Reload the maps folder without a restart (as SIGHUP does)",
+        dependencies=[Depends(require_admin)],
+        responses={
+            200: {"description": "Reloaded: `sites` now served, `took_s`."},
+            401: _401,
+            403: {"model": ErrorResponse, "description": "Admin calls are disabled (MMP_API_TOKEN unset)."},
+            409: {"model": ErrorResponse, "description": "A map file is bad (named in `detail`); the maps already "
+                  "loaded keep serving."},
+            503: _503,
+        },
+    )
+    async def reload_maps(request: Request) -> JSONResponse:
+        """Reads every `*.geojson` of MMP_MAPS_DIR (the configured folder only: nothing in the request names a path)
+        and swaps the whole set in at once; requests already being prepared finish on the old maps."""
+        return JSONResponse(await _state(request).reload_maps("admin"))
+
 
 def _exception_handlers(app: FastAPI) -> None:
     async def invalid(request: Request, exc: Exception) -> Response:
@@ -359,6 +443,18 @@ def _exception_handlers(app: FastAPI) -> None:
     async def unsupported(request: Request, exc: Exception) -> Response:
         return _error(415, str(exc), request)
 
+    async def unauthorized(request: Request, exc: Exception) -> Response:
+        resp = _error(401, str(exc), request)
+        resp.headers["WWW-Authenticate"] = "Bearer"
+        return resp
+
+    async def forbidden(request: Request, exc: Exception) -> Response:
+        return _error(403, str(exc), request)
+
+    async def reload_failed(request: Request, exc: Exception) -> Response:
+        st = _state(request)
+        return _error(409, str(exc), request, sites=sorted(st.predictor.sites) if st.predictor else None)
+
     async def unavailable(request: Request, exc: Exception) -> Response:
         assert isinstance(exc, Unavailable)
         st = _state(request)
@@ -369,7 +465,7 @@ def _exception_handlers(app: FastAPI) -> None:
 
     handlers: dict[type[Exception], Callable[[Request, Exception], Awaitable[Response]]] = {
         RequestInvalid: invalid, UnknownSite: unknown_site, TooLarge: too_large, _UnsupportedMedia: unsupported,
-        Unavailable: unavailable,
+        Unavailable: unavailable, Unauthorized: unauthorized, Forbidden: forbidden, ReloadFailed: reload_failed,
     }
     for exc_type, handler in handlers.items():
         app.add_exception_handler(exc_type, handler)

@@ -96,7 +96,7 @@ def paths_drivable(
     coords = np.concatenate([np.broadcast_to(start[:, None, None, :], (n, m, 1, 2)), paths], axis=2).reshape(n * m, h + 1, 2)
     # Whole paths first: most pass, and a path that passes whole passes with its start trimmed (a sub-curve of it).
     # (A zero-length path is a degenerate line: GEOS then tests its point.)
-    ok = np.asarray(shapely.covers(site_map.drivable, shapely.linestrings(coords)), dtype=bool)
+    ok = site_map.covers(shapely.linestrings(coords))  # under the site's GEOS lock: prepared geometry is not thread-safe
     skip_k = np.repeat(skip, m)
     retry = ~ok & (skip_k > 0.0)
     if retry.any():
@@ -104,7 +104,7 @@ def paths_drivable(
         again = np.ones(trimmed.shape[0], dtype=bool)
         test = ~short
         if test.any():
-            again[test] = shapely.covers(site_map.drivable, shapely.linestrings(trimmed[test]))
+            again[test] = site_map.covers(shapely.linestrings(trimmed[test]))
         ok[retry] = again
     return ok.reshape(n, m)
 

@@ -35,3 +35,15 @@ class Unavailable(RuntimeError):
     def __init__(self, reason: str, message: str) -> None:
         self.reason = reason
         super().__init__(message)
+
+
+class Unauthorized(PermissionError):
+    """The bearer token is missing or wrong (→ 401 with ``WWW-Authenticate: Bearer``)."""
+
+
+class Forbidden(PermissionError):
+    """The call is disabled by configuration (→ 403)."""
+
+
+class ReloadFailed(RuntimeError):
+    """A map reload found a bad file; the maps already loaded keep serving (→ 409). The message names the file."""

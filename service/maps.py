@@ -18,6 +18,7 @@ import json
 import logging
 import math
 import re
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -80,6 +81,25 @@ class SiteMap:
     warnings: list[str] = field(default_factory=list)
     _tiles: list[BaseGeometry] = field(default_factory=list, repr=False)
     _tile_tree: STRtree | None = field(default=None, repr=False)
+    # GEOS prepared geometries are not thread-safe (libgeos/geos#825): shapely releases the GIL, and two
+    # threads testing the same prepared ``drivable`` at once crash the process (seen under load). Every
+    # prepared-geometry predicate on ``drivable`` holds this lock; the calls are short (well under a ms).
+    geos_lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
+
+    def __getstate__(self) -> dict[str, Any]:  # a lock does not pickle (e.g. to a DataLoader worker)
+        state = dict(self.__dict__)
+        state.pop("geos_lock", None)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.geos_lock = threading.Lock()
+        shapely.prepare(self.drivable)
+
+    def covers(self, geoms: Any) -> npt.NDArray[np.bool_]:
+        """``shapely.covers(drivable, geoms)``, element-wise, under :attr:`geos_lock`."""
+        with self.geos_lock:
+            return np.asarray(shapely.covers(self.drivable, geoms), dtype=bool)
 
     def __post_init__(self) -> None:
         shapely.prepare(self.drivable)
@@ -96,7 +116,8 @@ class SiteMap:
 
     def contains_xy(self, x_m: npt.ArrayLike, y_m: npt.ArrayLike) -> npt.NDArray[np.bool_]:
         """Whether site-frame points are on drivable ground (boundary counts as drivable)."""
-        return np.asarray(shapely.intersects_xy(self.drivable, x_m, y_m), dtype=bool)
+        with self.geos_lock:
+            return np.asarray(shapely.intersects_xy(self.drivable, x_m, y_m), dtype=bool)
 
     def in_bounds(self, x_m: float, y_m: float, margin_m: float = 0.0) -> bool:
         """Whether a point lies inside the site's bounding box grown by ``margin_m``."""

@@ -211,9 +211,11 @@ class ServiceMetrics:
         self.ready = Gauge("ready", "1 when the service is ready (model and maps loaded, warmed up, not draining).")
         self.model_info = Gauge("model_info", "The loaded model (value 1).", ("name", "version", "sha256"))
         self.sites = Gauge("sites_loaded", "Site maps loaded.")
+        self.map_reloads = Counter("map_reloads_total", "Map folder reloads (SIGHUP or POST /admin/reload-maps), by "
+                                   "result: ok, or failed (the old maps kept serving).", ("result",))
         for m in (self.requests, self.latency, self.stage, self.batch_agents, self.request_agents, self.batches,
                   self.agents, self.queue_depth, self.preparing, self.inflight, self.shed, self.zeroed, self.all_failed,
-                  self.warnings, self.ready, self.model_info, self.sites):
+                  self.warnings, self.ready, self.model_info, self.sites, self.map_reloads):
             r.add(m)
 
     def render(self) -> str:

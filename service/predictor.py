@@ -59,6 +59,10 @@ log = logging.getLogger(__name__)
 
 MAX_ERRORS = 50  # validation entries reported per request
 INLINE_MAX_BODY_BYTES = 16 * 1024  # bodies up to this size are parsed on the event loop (~0.1 ms)
+# A body parsed on a worker thread counts as len(body) // this many agents while it waits for the thread
+# (an underestimate: one agent with a 6-state history is ~700 bytes), so requests queued for the
+# preparation threads are bounded by MMP_MAX_QUEUE_AGENTS too instead of piling up unbounded.
+PROVISIONAL_BYTES_PER_AGENT = 4096
 START_SKIP_FRACTION = 0.5  # drivable check skips this fraction of the vehicle length at the start of each path
 _CONVERGENCE_STEP_DEG = 1e-5
 # Model state input (speed, accel, yaw_rate) is clipped to the request's accepted ranges: derived values from jittery
@@ -241,9 +245,15 @@ class Predictor:
             if len(req.agents) <= self.settings.inline_max_agents:
                 prepared, ticket = self._prepare(req, single, t0)
             else:
-                prepared, ticket = await self._prepare_in_pool(req, single, t0)
+                # admitted here, before waiting for a thread: the wait counts against the queue bound
+                site = self._check(req, single)
+                early = self.batcher.admit(len(req.agents))
+                prepared, ticket = await self._prepare_in_pool(req, single, t0, early, site)
         else:
-            prepared, ticket = await self._prepare_in_pool(body, single, t0)
+            # provisional, see above; capped at the per-request limit so an oversized request gets its 413, not a 503
+            guess = min(len(body) // PROVISIONAL_BYTES_PER_AGENT, self.settings.max_agents_per_request)
+            early = self.batcher.admit(max(1, guess))
+            prepared, ticket = await self._prepare_in_pool(body, single, t0, early)
         try:
             n = len(prepared.agent_ids)
             if info is not None:
@@ -257,30 +267,59 @@ class Predictor:
         self.metrics.stage.observe(out.infer_s, stage="infer")
         return prepared, out
 
-    async def _prepare_in_pool(self, req: PredictRequest | bytes, single: bool, t0: float) -> tuple[Prepared, Ticket]:
-        cfut: Future[tuple[Prepared, Ticket]] = self.executor.submit(self._prepare, req, single, t0)
+    async def _prepare_in_pool(self, req: PredictRequest | bytes, single: bool, t0: float, early: Ticket,
+                               site: SiteMap | None = None) -> tuple[Prepared, Ticket]:
+        """``_prepare`` on a worker thread, holding the ``early`` reservation while it waits (released on any failure)."""
+        try:
+            cfut: Future[tuple[Prepared, Ticket]] = self.executor.submit(self._prepare, req, single, t0, early, site)
+        except BaseException:
+            self.batcher.release(early)
+            raise
         try:
             return await asyncio.wrap_future(cfut)
         except asyncio.CancelledError:
-            cfut.add_done_callback(self._release_abandoned)  # the ticket it will hold must go back
+            cfut.add_done_callback(lambda f: self._release_abandoned(f, early))  # its tickets must go back
             raise
 
-    def _release_abandoned(self, cfut: Future[tuple[Prepared, Ticket]]) -> None:
+    def _release_abandoned(self, cfut: Future[tuple[Prepared, Ticket]], early: Ticket | None = None) -> None:
+        if early is not None:
+            self.batcher.release(early)  # idempotent: a no-op when _prepare released or used it
         if not cfut.cancelled() and cfut.exception() is None:
             self.batcher.release(cfut.result()[1])
 
-    def _prepare(self, req: PredictRequest | bytes, single: bool, t0: float) -> tuple[Prepared, Ticket]:
-        """Parse (when given bytes), check limits, admit, validate and resample, rasterize."""
-        if isinstance(req, bytes):
-            req = parse_request(req)
+    def _check(self, req: PredictRequest, single: bool) -> SiteMap:
+        """The per-request limits and the site lookup (before any reservation)."""
         n = len(req.agents)
         if n > self.settings.max_agents_per_request:
             raise TooLarge(f"{n} agents in one request; at most {self.settings.max_agents_per_request} are allowed "
                            "(MMP_MAX_AGENTS_PER_REQUEST)")
         if single and n != 1:
             raise RequestInvalid([_entry(["body", "agents"], f"POST /v1/render takes exactly one agent, got {n}", "too_long")])
-        site = self._site(req.site_id)
-        ticket = self.batcher.admit(n)
+        return self._site(req.site_id)
+
+    def _prepare(self, req: PredictRequest | bytes, single: bool, t0: float, early: Ticket | None = None,
+                 site: SiteMap | None = None) -> tuple[Prepared, Ticket]:
+        """Parse (when given bytes), check limits, admit, validate and resample, rasterize.
+
+        ``early`` is a reservation made before the thread hop: kept when it matches the agent count, else
+        swapped for an exact one (which may be refused with 503 queue_full). ``site`` skips the checks done then.
+        """
+        ticket: Ticket | None = early
+        try:
+            if isinstance(req, bytes):
+                req = parse_request(req)
+            if site is None:
+                site = self._check(req, single)
+            n = len(req.agents)
+            if ticket is not None and ticket.agents != n:
+                self.batcher.release(ticket)
+                ticket = None
+            if ticket is None:
+                ticket = self.batcher.admit(n)
+        except BaseException:
+            if ticket is not None:
+                self.batcher.release(ticket)
+            raise
         try:
             histories, sizes, warnings = self._histories(req, site)
             t1 = time.perf_counter()
@@ -302,16 +341,22 @@ class Predictor:
         )
         return prepared, ticket
 
+    def replace_sites(self, sites: dict[str, SiteMap]) -> None:
+        """Serve ``sites`` from now on (one reference swap: requests already prepared keep their old SiteMap)."""
+        self.sites = sites
+        self.metrics.sites.set(len(sites))
+
     def _site(self, site_id: str | None) -> SiteMap:
+        sites = self.sites  # read once: a map reload swaps the dict, never mutates it
         if site_id is None:
-            if len(self.sites) == 1:
-                return next(iter(self.sites.values()))
+            if len(sites) == 1:
+                return next(iter(sites.values()))
             raise RequestInvalid([_entry(
-                ["body", "site_id"], f"is required when several sites are loaded (loaded: {sorted(self.sites)})", "missing"
+                ["body", "site_id"], f"is required when several sites are loaded (loaded: {sorted(sites)})", "missing"
             )])
-        site = self.sites.get(site_id)
+        site = sites.get(site_id)  # a lookup, never a path: site ids are not joined into file names
         if site is None:
-            raise UnknownSite(site_id, sorted(self.sites))
+            raise UnknownSite(site_id, sorted(sites))
         return site
 
     def _histories(self, req: PredictRequest, site: SiteMap) -> tuple[

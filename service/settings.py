@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 LogLevel = Literal["debug", "info", "warning", "error"]
@@ -73,6 +73,13 @@ class Settings(BaseSettings):
         "'outside_site_bounds' warning, m.",
     )
 
+    # ---- access
+    api_token: SecretStr | None = Field(
+        default=None,
+        description="Bearer token required on /predict, /v1/render and /admin/* (401 when missing or wrong, compared "
+        "in constant time); unset or empty = open, and admin calls disabled. Probes and /metrics stay open.",
+    )
+
     # ---- lifecycle
     warmup_runs: int = Field(
         default=3, ge=0, le=1000, description="Warm-up inferences (at batch 1 and at the max batch) before readiness."
@@ -86,6 +93,11 @@ class Settings(BaseSettings):
         default=5, ge=0, le=3600,
         description="Then: how long in-flight requests may take to finish before they are cancelled, s.",
     )
+
+    @field_validator("api_token", mode="after")
+    @classmethod
+    def _empty_token_is_none(cls, v: SecretStr | None) -> SecretStr | None:
+        return v if v is not None and v.get_secret_value() else None
 
     @model_validator(mode="after")
     def _consistent(self) -> "Settings":
