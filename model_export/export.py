@@ -132,16 +132,22 @@ class _Calib:
 
 def quantize_int8(plain_fp32: Path, out_plain: Path, calib: SampleSet, n_calib: int = 512) -> None:
     """Static QDQ int8 (uint8 activations, int8 weights), calibrated on training rasters."""
+    import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
     with tempfile.TemporaryDirectory() as d:
         pre = Path(d) / "pre.onnx"
         quant_pre_process(str(plain_fp32), str(pre), skip_symbolic_shape=True)
+        # Only the backbone and the hidden layer are quantized: the last Gemm (metres and logits)
+        # and everything after it (scale, reshape, softmax) stay float, so the outputs keep
+        # their precision and the probabilities still sum to 1.
+        gemms = [n.name for n in onnx.load(str(pre)).graph.node if n.op_type == "Gemm"]
         quantize_static(
             str(pre), str(out_plain), _Calib(calib, n_calib), quant_format=QuantFormat.QDQ,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-            calibrate_method=CalibrationMethod.MinMax,
+            calibrate_method=CalibrationMethod.MinMax, op_types_to_quantize=["Conv", "Gemm"],
+            nodes_to_exclude=gemms[-1:],
         )
 
 
@@ -209,7 +215,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             quantize_int8(plain, qplain, train)
             qmeta = build_metadata(model, spec, test.meta, name=name + "-int8", version=args.version, evaluation=evaluation,
                                    quantization={"method": "static QDQ", "activations": "uint8", "weights": "int8 per-channel",
-                                                 "calibration": "512 training rasters, MinMax"}, train_extra=train_extra)
+                                                 "calibration": "512 training rasters, MinMax",
+                                                 "quantized_ops": "Conv, hidden Gemm; output layer float"}, train_extra=train_extra)
             qlm = write_model(qplain, args.int8, qmeta)
             q_traj, _ = ort_predict(qlm, test, len(test))
             q_ade = float(metrics.min_ade(q_traj, gt).mean())
