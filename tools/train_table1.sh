@@ -11,7 +11,7 @@ PY=${PYTHON:-.venv/bin/python}
 mkdir -p "$RUNS"
 train() {  # $1 = modes
   "$PY" -m model_export.train --data "$DATA" --out "$RUNS/m$1" --modes "$1" --budget-min "$BUDGET" \
-    --threads 1 --max-val 3000 --no-progress $([ -f "$RUNS/m$1/last.pt" ] && echo --resume) > "$RUNS/m$1.log" 2>&1
+    --lr 1e-3 --threads 1 --max-val 3000 --no-progress $([ -f "$RUNS/m$1/last.pt" ] && echo --resume) > "$RUNS/m$1.log" 2>&1
 }
 for pair in "5 1" "3 2"; do
   set -- $pair
