@@ -93,6 +93,12 @@ class Settings(BaseSettings):
         default=5, ge=0, le=3600,
         description="Then: how long in-flight requests may take to finish before they are cancelled, s.",
     )
+    keep_alive_s: int = Field(
+        default=75, ge=1, le=3600,
+        description="How long an idle keep-alive connection stays open, s. Longer than any load balancer's or "
+                    "client pool's idle timeout (60 s is common), so the server never closes a connection a "
+                    "client is about to reuse (that race surfaces as a transport error under load).",
+    )
 
     @field_validator("api_token", mode="after")
     @classmethod
