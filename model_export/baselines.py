@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from service.geometry import site_to_agent
+from service.geometry import site_to_agent_batch
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -92,11 +92,8 @@ def _origin(h: FloatArray, pose: npt.ArrayLike | None) -> FloatArray:
 
 
 def _to_agent(points_site: FloatArray, origin: FloatArray) -> FloatArray:
-    """(N, H, 2) site frame → (N, 1, H, 2) agent frame via :func:`service.geometry.site_to_agent`."""
-    out = np.empty_like(points_site)
-    for i in range(points_site.shape[0]):
-        out[i] = site_to_agent(points_site[i], origin[i, :2], float(origin[i, 2]))
-    return out[:, None]
+    """(N, H, 2) site frame → (N, 1, H, 2) agent frame via :func:`service.geometry.site_to_agent_batch`."""
+    return site_to_agent_batch(points_site, origin)[:, None]
 
 
 def _check_horizon(horizon_steps: int, step_s: float) -> None:

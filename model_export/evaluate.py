@@ -37,8 +37,8 @@ from model_export import metrics
 from model_export.baselines import constant_velocity, ekf_ctra
 from model_export.samples import MANOEUVRES, SampleSet
 from service.drivable import filter_modes
+from service.geometry import agent_to_site_batch
 from service.maps import SiteMap, load_maps_dir
-from service.model import agent_to_site_batch
 from service.render import draw_modes, encode_png
 
 MISS_THRESHOLD_M = 2.0

@@ -61,6 +61,36 @@ def box_corners(center_xy_m: npt.ArrayLike, heading_rad: float, length_m: float,
     return agent_to_site(local, center_xy_m, heading_rad)
 
 
+def _check_poses(p: FloatArray, pose: FloatArray) -> tuple[int, ...]:
+    if pose.ndim != 2 or pose.shape[1] != 3 or p.shape[0] != pose.shape[0] or p.shape[-1] != 2:
+        raise ValueError(f"points {p.shape} and poses {pose.shape} do not match (N, ..., 2) / (N, 3)")
+    return (1,) * (p.ndim - 2)
+
+
+def agent_to_site_batch(points_agent_m: npt.ArrayLike, poses: npt.ArrayLike) -> FloatArray:
+    """Agent-frame points (N, ..., 2) → site frame (N, ..., 2) for poses (N, 3) = (x_m, y_m, heading_rad)."""
+    p = np.asarray(points_agent_m, dtype=np.float64)
+    pose = np.asarray(poses, dtype=np.float64)
+    extra = _check_poses(p, pose)
+    c = np.cos(pose[:, 2]).reshape(-1, *extra)
+    s = np.sin(pose[:, 2]).reshape(-1, *extra)
+    x = p[..., 0] * c - p[..., 1] * s + pose[:, 0].reshape(-1, *extra)
+    y = p[..., 0] * s + p[..., 1] * c + pose[:, 1].reshape(-1, *extra)
+    return np.stack([x, y], axis=-1)
+
+
+def site_to_agent_batch(points_site_m: npt.ArrayLike, poses: npt.ArrayLike) -> FloatArray:
+    """Inverse of :func:`agent_to_site_batch`: site-frame points (N, ..., 2) → each pose's agent frame."""
+    p = np.asarray(points_site_m, dtype=np.float64)
+    pose = np.asarray(poses, dtype=np.float64)
+    extra = _check_poses(p, pose)
+    c = np.cos(pose[:, 2]).reshape(-1, *extra)
+    s = np.sin(pose[:, 2]).reshape(-1, *extra)
+    dx = p[..., 0] - pose[:, 0].reshape(-1, *extra)
+    dy = p[..., 1] - pose[:, 1].reshape(-1, *extra)
+    return np.stack([dx * c + dy * s, -dx * s + dy * c], axis=-1)
+
+
 def _check_lonlat(lon_deg: float, lat_deg: float, what: str = "origin") -> None:
     if not (math.isfinite(lon_deg) and -180.0 <= lon_deg <= 180.0):
         raise ValueError(f"{what}: longitude {lon_deg!r} is outside [-180, 180] degrees")

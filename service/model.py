@@ -430,20 +430,6 @@ def load_model(path: str | Path, *, intra_op_threads: int = 1) -> LoadedModel:
 # ----------------------------------------------------------------------------- decoding
 
 
-def agent_to_site_batch(points_agent_m: npt.ArrayLike, poses: npt.ArrayLike) -> npt.NDArray[np.float64]:
-    """Agent-frame points (N, ..., 2) → site frame (N, ..., 2) for poses (N, 3) = (x_m, y_m, heading_rad)."""
-    p = np.asarray(points_agent_m, dtype=np.float64)
-    pose = np.asarray(poses, dtype=np.float64)
-    if pose.ndim != 2 or pose.shape[1] != 3 or p.shape[0] != pose.shape[0] or p.shape[-1] != 2:
-        raise ValueError(f"points {p.shape} and poses {pose.shape} do not match (N, ..., 2) / (N, 3)")
-    extra = (1,) * (p.ndim - 2)
-    c = np.cos(pose[:, 2]).reshape(-1, *extra)
-    s = np.sin(pose[:, 2]).reshape(-1, *extra)
-    x = p[..., 0] * c - p[..., 1] * s + pose[:, 0].reshape(-1, *extra)
-    y = p[..., 0] * s + p[..., 1] * c + pose[:, 1].reshape(-1, *extra)
-    return np.stack([x, y], axis=-1)
-
-
 def future_times(t_newest_s: npt.ArrayLike, horizon_steps: int, step_s: float) -> npt.NDArray[np.float64]:
     """(N,) newest times → (N, H) times of the predicted points, ``t_newest + (k+1)·step_s``."""
     t = np.asarray(t_newest_s, dtype=np.float64)

@@ -39,10 +39,11 @@ from pydantic import ValidationError
 from service.batching import BatchOutput, MicroBatcher, Ticket
 from service.drivable import filter_modes
 from service.errors import RequestInvalid, TooLarge, Unavailable, UnknownSite
+from service.geometry import agent_to_site_batch
 from service.history import MAX_SPEED_MPS, HistoryError, ResampledHistory, resample
 from service.maps import SiteMap, load_maps_dir
 from service.metrics import ServiceMetrics
-from service.model import LoadedModel, agent_to_site_batch, future_times, load_model
+from service.model import LoadedModel, future_times, load_model
 from service.raster import rasterize_batch
 from service.render import draw_modes, encode_png
 from service.schemas import (

@@ -12,13 +12,12 @@ import pytest
 from pydantic import ValidationError
 from service_helpers import TEST_SPEC, fixture_metadata, fixture_probabilities, pattern, write_fixture_model
 
-from service.geometry import site_to_agent
+from service.geometry import agent_to_site_batch, site_to_agent, site_to_agent_batch
 from service.model import (
     METADATA_KEY,
     ModelError,
     ModelMetadata,
     TensorInfo,
-    agent_to_site_batch,
     attach_metadata,
     future_times,
     load_model,
@@ -167,6 +166,7 @@ def test_agent_to_site_batch_inverts_site_to_agent() -> None:
     pts_site = rng.uniform(-200, 200, (5, 3, 4, 2))
     pts_agent = np.stack([site_to_agent(pts_site[i], poses[i, :2], poses[i, 2]) for i in range(5)])
     np.testing.assert_allclose(agent_to_site_batch(pts_agent, poses), pts_site, atol=1e-9)
+    np.testing.assert_allclose(site_to_agent_batch(pts_site, poses), pts_agent, atol=1e-9)
     # known answer: heading north, 10 m forward, 2 m left
     out = agent_to_site_batch(np.array([[[10.0, 2.0]]]), np.array([[1.0, 1.0, math.pi / 2]]))
     np.testing.assert_allclose(out, [[[-1.0, 11.0]]], atol=1e-12)

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from model_export.samples import VEHICLE_TYPES as SAMPLE_VEHICLE_TYPES
 from service.geometry import SiteProjection
 
 Columns = dict[str, np.ndarray]
@@ -51,7 +52,7 @@ TRACK_COLUMNS: tuple[str, ...] = (
     "width",
     "vehicle_type",
 )
-VEHICLE_TYPES: frozenset[str] = frozenset({"pickup", "dump_truck", "haul_truck"})
+VEHICLE_TYPES: frozenset[str] = frozenset(SAMPLE_VEHICLE_TYPES)  # one list, shared with the samples format
 FLOAT_COLUMNS: tuple[str, ...] = ("t", "x", "y", "heading", "speed", "accel", "yaw_rate", "length", "width")
 NULLABLE_COLUMNS: frozenset[str] = frozenset({"accel", "yaw_rate"})
 MAX_SPEED_M_S = 60.0
