@@ -133,9 +133,11 @@ def _run_means(
     return mean_v[keep], vt[keep]
 
 
-def track_statistics(cols: Mapping[str, np.ndarray]) -> dict[str, dict[str, tuple[float, float] | int]]:
-    """Per vehicle_type statistics: keys of :data:`REFERENCE_PICKUP` → (low, high) plus
-    ``"n_rows"``. Values are NaN where a class has no qualifying rows."""
+def _row_classes(cols: Mapping[str, np.ndarray]) -> tuple[
+    FloatArray, FloatArray, FloatArray, FloatArray, npt.NDArray[np.str_], npt.NDArray[np.bool_], npt.NDArray[np.bool_],
+    npt.NDArray[np.bool_],
+]:
+    """Per row: accel, yaw rate, jerk, speed, vehicle type, and the moving / turn / through-movement masks."""
     accel, yaw, jerk, _ = _per_track_derivatives(cols)
     speed = np.asarray(cols["speed"], dtype=np.float64)
     vt = np.asarray(cols["vehicle_type"]).astype(str)
@@ -143,6 +145,13 @@ def track_statistics(cols: Mapping[str, np.ndarray]) -> dict[str, dict[str, tupl
     kappa = np.abs(yaw) / np.maximum(speed, MOVING_SPEED_MIN)
     turn = moving & (kappa > TURN_CURVATURE_MIN)
     through = (speed > 2.0) & (kappa < THROUGH_CURVATURE_MAX)
+    return accel, yaw, jerk, speed, vt, moving, turn, through
+
+
+def track_statistics(cols: Mapping[str, np.ndarray]) -> dict[str, dict[str, tuple[float, float] | int]]:
+    """Per vehicle_type statistics: keys of :data:`REFERENCE_PICKUP` → (low, high) plus
+    ``"n_rows"``. Values are NaN where a class has no qualifying rows."""
+    accel, yaw, jerk, speed, vt, moving, turn, through = _row_classes(cols)
     a_lat = np.abs(speed * yaw)
     out: dict[str, dict[str, tuple[float, float] | int]] = {}
 
@@ -243,13 +252,7 @@ def plot_calibration(cols: Mapping[str, np.ndarray], path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    accel, yaw, jerk, _ = _per_track_derivatives(cols)
-    speed = np.asarray(cols["speed"], dtype=np.float64)
-    vt = np.asarray(cols["vehicle_type"]).astype(str)
-    moving = speed > MOVING_SPEED_MIN
-    kappa = np.abs(yaw) / np.maximum(speed, MOVING_SPEED_MIN)
-    turn = moving & (kappa > TURN_CURVATURE_MIN)
-    through = (speed > 2.0) & (kappa < THROUGH_CURVATURE_MAX)
+    accel, yaw, jerk, speed, vt, moving, turn, through = _row_classes(cols)
     panels: list[tuple[str, FloatArray, npt.NDArray[np.bool_], tuple[float, float], tuple[float, float]]] = [
         ("speed in turns [m/s]", speed, turn, (2.0, 5.7), (0, 12)),
         ("speed through [m/s]", speed, through, (7.0, 10.4), (0, 12)),
