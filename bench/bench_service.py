@@ -6,7 +6,8 @@
    and batch 32, on real rasters of the sample site.
 2. Starts ``python -m service`` on a free 127.0.0.1 port and drives it from another process
    (``--client``, over loopback, keep-alive): 1-agent and 32-agent requests one at a time
-   (latency p50/p95/p99), then several connections sending 32-agent requests back to back
+   (latency p50/p95/p99) from a minimal raw-socket HTTP/1.1 client, the 1-agent case again from
+   httpx (what a Python client pays on top), then several connections sending 32-agent requests back to back
    (throughput at saturation, agents/s). Every loop is bounded in count and in time.
 3. Prints the figures, the ratio of service throughput to bare onnxruntime throughput at
    batch 32, and whether the targets hold (ratio ≥ 0.8; 1-agent p50 within 2 ms of bare batch 1).
@@ -73,23 +74,35 @@ def _body(site_id: str, agents: list[dict[str, Any]]) -> bytes:
     return json.dumps({"site_id": site_id, "frame": "local", "filter_non_drivable": True, "agents": agents}).encode()
 
 
+DEFAULT_REQUESTS = REPO / "bench" / "requests" / "pit-000-001.json"
+
+
+def workload(maps: Path, requests: str) -> tuple[str, list[dict[str, Any]]]:
+    """(site_id, 64 agents): recorded histories from a requests file (bench/make_requests.py), or ``random``."""
+    from service.maps import load_maps_dir
+
+    if requests == "random":
+        site = next(iter(load_maps_dir(maps).values()))
+        return site.site_id, _agents(site, 64, seed=1)
+    doc = json.loads(Path(requests).read_text())
+    return str(doc["site_id"]), list(doc["agents"])
+
+
 # ----------------------------------------------------------------------------- bare onnxruntime
 
 
-def bare_onnxruntime(model_path: Path, maps: Path, threads: int, seconds: float) -> dict[str, float]:
-    from service.history import resample
+def bare_onnxruntime(model_path: Path, maps: Path, threads: int, seconds: float, requests: str) -> dict[str, float]:
+    from service.history import resample_states
     from service.maps import load_maps_dir
     from service.model import load_model
     from service.raster import rasterize_batch
 
     model = load_model(model_path, intra_op_threads=threads)
-    site = next(iter(load_maps_dir(maps).values()))
+    site_id, agents = workload(maps, requests)
+    site = load_maps_dir(maps)[site_id]
     spec = model.spec
-    agents = _agents(site, 32)
-    hists = []
-    for a in agents:
-        cols = {k: [s[k] for s in a["history"]] for k in ("t", "x", "y", "heading", "speed", "accel", "yaw_rate")}
-        hists.append(resample(**cols, steps=spec.history_steps, step_s=spec.history_step_s))
+    agents = agents[:32]
+    hists = [resample_states(a["history"], steps=spec.history_steps, step_s=spec.history_step_s) for a in agents]
     rasters = rasterize_batch(site, hists, [(9.0, 4.0)] * 32, spec)
     states = np.stack([h.state_vector for h in hists])
     out: dict[str, float] = {}
@@ -112,33 +125,107 @@ def bare_onnxruntime(model_path: Path, maps: Path, threads: int, seconds: float)
 # ----------------------------------------------------------------------------- client (separate process)
 
 
-def client(url: str, maps: Path, seconds: float, connections: int) -> dict[str, Any]:
+class RawClient:
+    """A minimal keep-alive HTTP/1.1 client on one socket (TCP_NODELAY): the request bytes are built once.
+
+    It measures the service rather than the client library: httpx spends ~1 ms of Python per request
+    building and parsing on this machine, which a dispatch system written in another language does not
+    pay. Reads the status line and ``content-length`` (the service always sends one) and returns the body.
+    """
+
+    def __init__(self, host: str, port: int) -> None:
+        self.host = host
+        self.sock = socket.create_connection((host, port), timeout=30.0)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.buf = b""
+
+    def request_bytes(self, path: str, body: bytes) -> bytes:
+        head = (f"POST {path} HTTP/1.1\r\nHost: {self.host}\r\nContent-Type: application/json\r\n"
+                f"Content-Length: {len(body)}\r\n\r\n")
+        return head.encode("ascii") + body
+
+    def send(self, raw: bytes) -> tuple[int, bytes]:
+        self.sock.sendall(raw)
+        while b"\r\n\r\n" not in self.buf:
+            chunk = self.sock.recv(1 << 16)
+            if not chunk:
+                raise ConnectionError("server closed the connection")
+            self.buf += chunk
+        head, _, rest = self.buf.partition(b"\r\n\r\n")
+        lines = head.split(b"\r\n")
+        status = int(lines[0].split(b" ", 2)[1])
+        length = next(int(v) for k, _, v in (ln.partition(b":") for ln in lines[1:]) if k.strip().lower() == b"content-length")
+        while len(rest) < length:
+            chunk = self.sock.recv(1 << 16)
+            if not chunk:
+                raise ConnectionError("server closed the connection mid-body")
+            rest += chunk
+        self.buf = rest[length:]
+        return status, rest[:length]
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def client(url: str, maps: Path, seconds: float, connections: int, requests: str) -> dict[str, Any]:
     import httpx
 
-    from service.maps import load_maps_dir
-
-    site = next(iter(load_maps_dir(maps).values()))
-    b1 = _body(site.site_id, _agents(site, 1, seed=1))
-    b32 = _body(site.site_id, _agents(site, 32, seed=2))
+    site_id, agents = workload(maps, requests)
+    singles = [_body(site_id, [a]) for a in agents]  # 1-agent requests cycle through the agents
+    b32s = [_body(site_id, agents[i:i + 32]) for i in range(0, len(agents) - 31, 32)]
+    b32 = b32s[0]
     headers = {"content-type": "application/json"}
     res: dict[str, Any] = {}
+    modes = {"total": 0, "drivable": 0}
 
-    def sequential(body: bytes, max_n: int) -> list[float]:
+    def count_modes(data: bytes) -> None:
+        for pred in json.loads(data)["predictions"]:
+            for m in pred["modes"]:
+                modes["total"] += 1
+                modes["drivable"] += bool(m["drivable"])
+
+    def sequential(bodies: list[bytes], max_n: int) -> list[float]:
         lat = []
         with httpx.Client(base_url=url, timeout=30.0) as c:
-            for _ in range(20):
-                c.post("/predict", content=body, headers=headers).raise_for_status()
+            for i in range(20):
+                c.post("/predict", content=bodies[i % len(bodies)], headers=headers).raise_for_status()
             t_end = time.perf_counter() + seconds
             while len(lat) < max_n and time.perf_counter() < t_end:
+                body = bodies[len(lat) % len(bodies)]
                 t0 = time.perf_counter()
                 r = c.post("/predict", content=body, headers=headers)
                 lat.append(time.perf_counter() - t0)
                 r.raise_for_status()
         return lat
 
-    for name, body, max_n in (("agents1", b1, 3000), ("agents32", b32, 1000)):
-        lat = sequential(body, max_n)
+    def sequential_raw(bodies: list[bytes], max_n: int) -> list[float]:
+        host, port = url.removeprefix("http://").split(":")
+        c = RawClient(host, int(port))
+        raws = [c.request_bytes("/predict", b) for b in bodies]
+        try:
+            for raw in raws:  # warm-up, and the share of drivable modes in the answers
+                status, data = c.send(raw)
+                if status != 200:
+                    raise RuntimeError(f"POST /predict answered {status}: {data[:200]!r}")
+                count_modes(data)
+            lat = []
+            t_end = time.perf_counter() + seconds
+            while len(lat) < max_n and time.perf_counter() < t_end:
+                raw = raws[len(lat) % len(raws)]
+                t0 = time.perf_counter()
+                status, data = c.send(raw)
+                lat.append(time.perf_counter() - t0)
+                if status != 200:
+                    raise RuntimeError(f"POST /predict answered {status}: {data[:200]!r}")
+        finally:
+            c.close()
+        return lat
+
+    for name, fn, bodies, max_n in (("agents1", sequential_raw, singles, 3000), ("agents32", sequential_raw, b32s, 1000),
+                                    ("agents1_httpx", sequential, singles, 3000)):
+        lat = fn(bodies, max_n)
         res[name] = {"n": len(lat), "p50_ms": _pct(lat, 50) * 1e3, "p95_ms": _pct(lat, 95) * 1e3, "p99_ms": _pct(lat, 99) * 1e3}
+    res["modes"] = modes
 
     counts = [0] * connections
     errors = [0] * connections
@@ -174,19 +261,25 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads, bare and in the service")
     ap.add_argument("--seconds", type=float, default=5.0, help="time bound of each measurement")
     ap.add_argument("--connections", type=int, default=4, help="concurrent connections at saturation")
+    ap.add_argument("--pin-threads", choices=("auto", "on", "off"), default="on",
+                    help="MMP_PIN_THREADS for the server (default on: the bench has the machine to itself)")
+    ap.add_argument("--requests", default=str(DEFAULT_REQUESTS),
+                    help="agents to send: a file of bench/make_requests.py (default: recorded histories on a test "
+                         "site) or 'random' (random drivable pixels, random headings, straight 3 s histories)")
     ap.add_argument("--client", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.client:
-        print(json.dumps(client(args.client, args.maps, args.seconds, args.connections)))
+        print(json.dumps(client(args.client, args.maps, args.seconds, args.connections, args.requests)))
         return 0
     if not args.model.is_file():
         print(f"error: model file not found: {args.model}", file=sys.stderr)
         return 2
-    bare = bare_onnxruntime(args.model, args.maps, args.threads, args.seconds)
+    bare = bare_onnxruntime(args.model, args.maps, args.threads, args.seconds, args.requests)
     port = _free_port()
     env = dict(os.environ, MMP_MODEL_PATH=str(args.model), MMP_MAPS_DIR=str(args.maps), MMP_HOST="127.0.0.1",
                MMP_PORT=str(port), MMP_ORT_INTRA_OP_THREADS=str(args.threads), MMP_ACCESS_LOG="false",
-               MMP_LOG_LEVEL="warning", MMP_DRAIN_DELAY_S="0")
+               MMP_LOG_LEVEL="warning", MMP_DRAIN_DELAY_S="0",
+               MMP_PIN_THREADS=args.pin_threads)
     server = subprocess.Popen([sys.executable, "-m", "service"], cwd=str(REPO), env=env)
     url = f"http://127.0.0.1:{port}"
     try:
@@ -208,7 +301,7 @@ def main() -> int:
             time.sleep(0.2)
         out = subprocess.run(
             [sys.executable, __file__, "--client", url, "--maps", str(args.maps), "--seconds", str(args.seconds),
-             "--connections", str(args.connections)],
+             "--connections", str(args.connections), "--requests", args.requests],
             check=True, capture_output=True, text=True, timeout=20 * args.seconds + 120,
         )
         svc = json.loads(out.stdout)
@@ -221,10 +314,14 @@ def main() -> int:
             server.wait()
     ratio = svc["saturation"]["agents_s"] / bare["throughput_b32_agents_s"]
     gap = svc["agents1"]["p50_ms"] - bare["batch1_ms"]
-    print(f"model {args.model.name}, onnxruntime intra-op threads {args.threads}, {os.cpu_count()} CPUs")
+    print(f"model {args.model.name}, onnxruntime intra-op threads {args.threads}, {os.cpu_count()} CPUs, "
+          f"MMP_PIN_THREADS={args.pin_threads}")
+    md = svc["modes"]
+    print(f"workload: {args.requests if args.requests == 'random' else Path(args.requests).name}; "
+          f"{md['drivable']} of {md['total']} returned modes drivable ({md['drivable'] / max(1, md['total']):.0%})")
     print(f"bare onnxruntime   batch 1: {bare['batch1_ms']:.3f} ms/agent   batch 32: {bare['batch32_per_agent_ms']:.3f} ms/agent "
           f"({bare['throughput_b32_agents_s']:.0f} agents/s)")
-    for k, label in (("agents1", "1-agent "), ("agents32", "32-agent")):
+    for k, label in (("agents1", "1-agent "), ("agents32", "32-agent"), ("agents1_httpx", "1-agent (httpx client)")):
         r = svc[k]
         print(f"service {label} request latency  p50 {r['p50_ms']:.2f} ms  p95 {r['p95_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms"
               f"  (n={r['n']})")

@@ -18,6 +18,7 @@ A 500 means a fault of the service, never of the request.
 from __future__ import annotations
 
 import asyncio
+import gc
 import hashlib
 import hmac
 import json
@@ -37,6 +38,7 @@ from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import __version__
+from service.cpu import pin_current_thread, plan_pinning
 from service.errors import Forbidden, ReloadFailed, RequestInvalid, TooLarge, Unauthorized, Unavailable, UnknownSite
 from service.maps import MapError, load_maps_dir
 from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
@@ -139,12 +141,21 @@ class EdgeMiddleware:
         self.app = app
         self.fastapi_app = fastapi_app
         self.state = state
+        self._route_cache: dict[str, str] = {}
 
     def _route(self, scope: Scope) -> str:
+        """The route template for the metrics label (cached per path for templates without parameters)."""
+        path = scope.get("path", "")
+        cached = self._route_cache.get(path)
+        if cached is not None:
+            return cached
         for route in self.fastapi_app.router.routes:
             match, _ = route.matches(scope)
             if match != Match.NONE:
-                return str(getattr(route, "path", UNMATCHED))
+                template = str(getattr(route, "path", UNMATCHED))
+                if template == path:  # a static route: the cache stays as small as the route table
+                    self._route_cache[path] = template
+                return template
         return UNMATCHED
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -340,14 +351,17 @@ def _routes(app: FastAPI) -> None:
         responses={200: {"model": PredictResponse, "description": "Predictions in request order."}, **_PREDICT_ERRORS},
         openapi_extra=_REQUEST_BODY,
         tags=["prediction"],
-        dependencies=[Depends(require_token)],
     )
-    async def predict(request: Request, predictor: PredictorDep) -> Response:
+    async def predict(request: Request) -> Response:
         """Modes sorted by probability (descending, summing to 1), trajectory points in the request's frame.
 
         With `filter_non_drivable` (default) a mode whose path crosses non-drivable ground gets probability 0 and the
         rest are renormalised; if every mode fails the raw probabilities stand and `warnings` says so.
         """
+        # The token check and the predictor lookup are called, not declared as dependencies: FastAPI's dependency
+        # resolution costs ~0.1 ms a request, a fair share of a 1-agent prediction's overhead.
+        await require_token(request)
+        predictor = await get_predictor(request)
         _require_json(request)
         body = await request.body()
         data = await predictor.predict(body, request.scope.get("mmp"))
@@ -501,7 +515,11 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         res = resources if resources is not None else await asyncio.to_thread(load_resources, settings)
-        predictor = Predictor(res, settings, state.metrics)
+        loop_cpus, infer_cpus = plan_pinning(settings.pin_threads)
+        if loop_cpus is not None:  # before the predictor exists: its preparation threads inherit the event loop's CPUs
+            pin_current_thread(loop_cpus)
+            log.info("threads pinned", extra={"event_loop_cpus": sorted(loop_cpus), "inference_cpus": sorted(infer_cpus or ())})
+        predictor = Predictor(res, settings, state.metrics, infer_cpus=infer_cpus)
         predictor.start()
         state.predictor = predictor
 
@@ -512,6 +530,10 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 log.exception("warm-up failed; staying not ready")
                 predictor.state = "failed"
                 return
+            # Everything loaded so far (model, maps, modules) lives as long as the process: move it out of the
+            # cyclic collector's view, so a full collection never walks it in the middle of a request.
+            gc.collect()
+            gc.freeze()
             predictor.mark_ready()
             state.metrics.ready.set(1 if state.readiness()[0] else 0)
             log.info("ready", extra={"warmup_s": round(took, 3), "model": predictor.model_ref["name"],

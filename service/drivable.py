@@ -24,6 +24,7 @@ agent with 5 modes on the demo site).
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -53,22 +54,26 @@ def _trim_starts(coords: npt.NDArray[np.float64], skip_m: npt.NDArray[np.float64
     """Move every vertex within the first ``skip_m`` of arc length to the point at ``skip_m``.
 
     coords (K, P, 2), skip_m (K,) → (trimmed coords (K, P, 2), short (K,) = path length ≤ skip_m).
+    Rows that are ``short`` come back unchanged (nothing of them is left to test).
+
+    Plain Python on purpose: the cut lies within the first segment or two (``skip_m`` is half a
+    vehicle length), so each path is walked only that far — a few µs a path, where the
+    vectorised form costs ~90 µs in numpy call overhead even for one agent.
     """
-    seg = np.diff(coords, axis=1)  # (K, P-1, 2)
-    seg_len = np.hypot(seg[..., 0], seg[..., 1])  # (K, P-1)
-    cum = np.cumsum(seg_len, axis=1)  # arc length at vertex i+1
-    total = cum[:, -1]
-    short = total <= skip_m
-    # Vertex j (1..P-1) is kept when its arc length exceeds skip; the cut lies on segment j-1 of the first kept j.
-    beyond = cum > skip_m[:, None]  # (K, P-1)
-    first = np.where(short, cum.shape[1] - 1, np.argmax(beyond, axis=1))  # segment index holding the cut
-    k = np.arange(coords.shape[0])
-    before = np.where(first > 0, cum[k, first - 1], 0.0)
-    frac = np.clip((skip_m - before) / np.maximum(seg_len[k, first], 1e-12), 0.0, 1.0)
-    cut = coords[k, first] + frac[:, None] * seg[k, first]  # (K, 2)
-    idx = np.arange(coords.shape[1])[None, :]
-    replace = idx <= first[:, None]  # vertices 0..first lie at or before the cut
-    out = np.where(replace[..., None], cut[:, None, :], coords)
+    out = coords.copy()
+    short = np.zeros(coords.shape[0], dtype=bool)
+    for k, (path, skip) in enumerate(zip(coords.tolist(), skip_m.tolist())):
+        run = 0.0  # arc length at vertex j
+        for j in range(len(path) - 1):
+            (x0, y0), (x1, y1) = path[j], path[j + 1]
+            d = math.hypot(x1 - x0, y1 - y0)
+            if run + d > skip:  # the cut is on segment j (d > 0 here)
+                f = (skip - run) / d
+                out[k, : j + 1] = (x0 + f * (x1 - x0), y0 + f * (y1 - y0))
+                break
+            run += d
+        else:
+            short[k] = True
     return out, short
 
 
@@ -90,22 +95,32 @@ def paths_drivable(
     n, m, h, _ = paths.shape
     if n == 0 or m == 0:
         return np.zeros((n, m), dtype=bool)
-    skip = np.broadcast_to(np.asarray(skip_m, dtype=np.float64), (n,))
-    if not np.isfinite(paths).all() or not np.isfinite(start).all() or (skip < 0).any() or not np.isfinite(skip).all():
+    # (Few numpy calls on this path: with one agent each costs more than its arithmetic.)
+    skip = np.asarray(skip_m, dtype=np.float64)
+    if skip.ndim == 0:
+        skip = np.full(n, float(skip))
+    if skip.shape != (n,):
+        raise ValueError(f"skip_m has shape {skip.shape}, expected a scalar or ({n},)")
+    lo, hi = float(skip.min()), float(skip.max())
+    if not (math.isfinite(float(paths.sum()) + float(start.sum()) + hi) and lo >= 0.0):
         raise ValueError("start_xy, paths_xy and skip_m must be finite, skip_m >= 0")
-    coords = np.concatenate([np.broadcast_to(start[:, None, None, :], (n, m, 1, 2)), paths], axis=2).reshape(n * m, h + 1, 2)
+    coords = np.empty((n, m, h + 1, 2), dtype=np.float64)
+    coords[:, :, 0] = start[:, None]
+    coords[:, :, 1:] = paths
+    coords = coords.reshape(n * m, h + 1, 2)
     # Whole paths first: most pass, and a path that passes whole passes with its start trimmed (a sub-curve of it).
     # (A zero-length path is a degenerate line: GEOS then tests its point.)
     ok = site_map.covers(shapely.linestrings(coords))  # under the site's GEOS lock: prepared geometry is not thread-safe
+    if ok.all():
+        return ok.reshape(n, m)
     skip_k = np.repeat(skip, m)
-    retry = ~ok & (skip_k > 0.0)
-    if retry.any():
+    retry = np.flatnonzero(~ok & (skip_k > 0.0))
+    if retry.size:
         trimmed, short = _trim_starts(coords[retry], skip_k[retry])
-        again = np.ones(trimmed.shape[0], dtype=bool)
-        test = ~short
-        if test.any():
-            again[test] = site_map.covers(shapely.linestrings(trimmed[test]))
-        ok[retry] = again
+        test = np.flatnonzero(~short)
+        ok[retry[short]] = True
+        if test.size:
+            ok[retry[test]] = site_map.covers(shapely.linestrings(trimmed[test]))
     return ok.reshape(n, m)
 
 

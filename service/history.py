@@ -98,6 +98,9 @@ def validate_arrays(
             if a.shape != (n,):
                 raise HistoryError(None, k, f"has shape {a.shape}, expected ({n},)")
             arrs[k] = a
+    if _plausible(arrs, max_gap_s):
+        return
+    # Something is wrong: find the first problem and name it.
     for k in FIELDS:
         if k not in arrs:
             continue
@@ -126,6 +129,31 @@ def validate_arrays(
             raise HistoryError(
                 i, "t", f"gap of {dt[i - 1]:.3f} s after t = {float(tt[i - 1])!r} s exceeds the {max_gap_s:g} s limit"
             )
+
+
+def _plausible(arrs: dict[str, npt.NDArray[np.float64]], max_gap_s: float) -> bool:
+    """All checks of :func:`validate_arrays` at once, in a handful of numpy calls (the common, valid case)."""
+    required = np.stack([arrs["t"], arrs["x"], arrs["y"], arrs["heading"], arrs["speed"]])
+    if not np.isfinite(required).all():
+        return False
+    for k in ("accel", "yaw_rate"):  # NaN allowed (derive), ±inf not
+        if k in arrs and np.isinf(arrs[k]).any():
+            return False
+    s = required[4]
+    if not (float(s.min()) >= 0.0 and float(s.max()) <= MAX_SPEED_MPS):
+        return False
+    if required.shape[1] > 1:
+        dt = np.diff(required[0])
+        if not (float(dt.min()) > 0.0 and float(dt.max()) <= max_gap_s):
+            return False
+    return True
+
+
+def _unwrap(heading: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """``np.unwrap`` (period 2π), skipped when no step reaches π: then it would return its input unchanged."""
+    if heading.shape[0] < 2 or float(np.abs(np.diff(heading)).max()) < math.pi:
+        return heading
+    return np.asarray(np.unwrap(heading), dtype=np.float64)
 
 
 def _derive(values: npt.NDArray[np.float64], t: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
@@ -158,7 +186,7 @@ def resample(
     tt = np.asarray(t, dtype=np.float64)
     xx = np.asarray(x, dtype=np.float64)
     yy = np.asarray(y, dtype=np.float64)
-    hh = np.unwrap(np.asarray(heading, dtype=np.float64))
+    hh = _unwrap(np.asarray(heading, dtype=np.float64))
     ss = np.asarray(speed, dtype=np.float64)
     n = tt.shape[0]
     aa = np.full(n, np.nan) if accel is None else np.asarray(accel, dtype=np.float64).copy()

@@ -156,7 +156,8 @@ def parse_request(body: bytes) -> PredictRequest:
 class Predictor:
     """Owns the model, the sites, the batcher and the preparation threads for one app."""
 
-    def __init__(self, resources: Resources, settings: Settings, metrics: ServiceMetrics) -> None:
+    def __init__(self, resources: Resources, settings: Settings, metrics: ServiceMetrics,
+                 infer_cpus: set[int] | None = None) -> None:
         self.model = resources.model
         self.sites = resources.sites
         self.settings = settings
@@ -174,6 +175,7 @@ class Predictor:
             max_wait_s=settings.max_wait_s,
             max_queue_agents=settings.max_queue_agents,
             on_batch=self._on_batch,
+            cpus=infer_cpus,
         )
         self.executor = ThreadPoolExecutor(max_workers=settings.prepare_threads, thread_name_prefix="mmp-prep")
         metrics.model_info.set(1, name=md.name, version=md.version, sha256=self.model.sha256)
@@ -550,19 +552,18 @@ def _rounded(values: npt.NDArray[np.float64], decimals: int) -> list[Any]:
 
 def _columns(agent: Agent) -> dict[str, Any]:
     """An agent's history as float arrays; ``x``/``y`` hold lon/lat for wgs84 until projected; NaN = not given."""
-    hist = agent.history
     nan = math.nan
-    x = [s.x if s.x is not None else (s.lon if s.lon is not None else nan) for s in hist]
-    y = [s.y if s.y is not None else (s.lat if s.lat is not None else nan) for s in hist]
-    return {
-        "t": np.array([s.t for s in hist], dtype=np.float64),
-        "x": np.array(x, dtype=np.float64),
-        "y": np.array(y, dtype=np.float64),
-        "heading": np.array([s.heading for s in hist], dtype=np.float64),
-        "speed": np.array([s.speed for s in hist], dtype=np.float64),
-        "accel": np.array([nan if s.accel is None else s.accel for s in hist], dtype=np.float64),
-        "yaw_rate": np.array([nan if s.yaw_rate is None else s.yaw_rate for s in hist], dtype=np.float64),
-    }
+    rows = [
+        (s.t,
+         s.x if s.x is not None else (s.lon if s.lon is not None else nan),
+         s.y if s.y is not None else (s.lat if s.lat is not None else nan),
+         s.heading, s.speed,
+         nan if s.accel is None else s.accel,
+         nan if s.yaw_rate is None else s.yaw_rate)
+        for s in agent.history
+    ]
+    cols = np.array(rows, dtype=np.float64).T.copy()  # (7, n), each row contiguous: one allocation, not seven
+    return dict(zip(("t", "x", "y", "heading", "speed", "accel", "yaw_rate"), cols))
 
 
 def _vehicle_size(agent: Agent) -> tuple[float, float]:

@@ -117,16 +117,34 @@ def get_preset(name: str) -> RasterSpec:
 DEFAULT_VEHICLE_SIZE_M = (9.0, 4.0)
 
 
+def _site_from_raster_affine(spec: RasterSpec, pose: tuple[float, float, float]) -> tuple[float, ...]:
+    """(a, b, c, d, e, f): site x = a·u + b·v + c, y = d·u + e·v + f for image point (u, v), agent at ``pose``.
+
+    Closed form of site_from_agent · agent_from_raster (raster (u, v) → agent ((v0 − v)·p, (u0 − u)·p)),
+    in plain floats: the per-request cost is a few multiplications, not matrix inverses.
+    """
+    x0, y0, h = pose
+    c, s = math.cos(h), math.sin(h)
+    p = spec.pixel_size_m
+    u0, v0 = spec.origin_uv
+    return (s * p, -c * p, x0 + p * (c * v0 - s * u0), -c * p, -s * p, y0 + p * (s * v0 + c * u0))
+
+
 def _raster_pose_matrices(
     spec: RasterSpec, pose: tuple[float, float, float]
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """(site_from_raster, raster_from_site) 3x3 for the agent pose (x_m, y_m, heading_rad)."""
     x0, y0, h = pose
     c, s = math.cos(h), math.sin(h)
-    site_from_agent = np.array([[c, -s, x0], [s, c, y0], [0.0, 0.0, 1.0]])
-    raster_from_agent = spec.raster_from_agent()
-    raster_from_site = raster_from_agent @ np.linalg.inv(site_from_agent)
-    site_from_raster = site_from_agent @ np.linalg.inv(raster_from_agent)
+    p = spec.pixel_size_m
+    u0, v0 = spec.origin_uv
+    a = _site_from_raster_affine(spec, pose)
+    site_from_raster = np.array([a[:3], a[3:], (0.0, 0.0, 1.0)])
+    raster_from_site = np.array([
+        [s / p, -c / p, u0 - (s * x0 - c * y0) / p],
+        [-c / p, -s / p, v0 + (c * x0 + s * y0) / p],
+        [0.0, 0.0, 1.0],
+    ])
     return site_from_raster, raster_from_site
 
 
@@ -140,16 +158,19 @@ def rasterize_map(site_map: "SiteMap", pose: tuple[float, float, float], spec: R
     from service.maps import fill_geometry  # local: maps imports nothing from here, avoid a cycle at import
 
     size = spec.size_px
-    site_from_raster, raster_from_site = _raster_pose_matrices(spec, pose)
     bm = site_map.bitmap
     if spec.pixel_size_m >= bm.pixel_size_m - 1e-9:
-        # dst integer index (c, r) ↔ continuous (c+.5, r+.5); src continuous (bc, br) ↔ index (bc−.5, br−.5).
-        to_cont = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
-        from_cont = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
-        m = from_cont @ bm.site_to_pixel() @ site_from_raster @ to_cont
+        # dst integer index (uc, vc) ↔ image point (uc+.5, vc+.5) → site (x, y) → bitmap continuous
+        # (col, row) = ((x − x0)/q, (y_top − y)/q) ↔ source index (col−.5, row−.5); q = bitmap pixel size.
+        a, b, c, d, e, f = _site_from_raster_affine(spec, pose)
+        q = bm.pixel_size_m
+        m = np.array([
+            [a / q, b / q, (c + 0.5 * (a + b) - bm.x0_m) / q - 0.5],
+            [-d / q, -e / q, (bm.y_top_m - f - 0.5 * (d + e)) / q - 0.5],
+        ])
         crop = cv2.warpAffine(
             bm.mask,
-            m[:2],
+            m,
             (size, size),
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_CONSTANT,
@@ -159,6 +180,7 @@ def rasterize_map(site_map: "SiteMap", pose: tuple[float, float, float], spec: R
         return np.asarray(crop, dtype=np.uint8)
     from shapely.geometry import Polygon
 
+    site_from_raster, raster_from_site = _raster_pose_matrices(spec, pose)
     corners = np.array([[0.0, 0.0, 1.0], [size, 0.0, 1.0], [size, size, 1.0], [0.0, size, 1.0]]) @ site_from_raster.T
     window = Polygon(corners[:, :2])
     mask = np.zeros((size, size), dtype=np.uint8)
@@ -178,29 +200,31 @@ def draw_history(
     The box K steps back (K = 0 newest) is red (255·b, 0, 0), b = max(0, 1 − K·δ). One
     ``cv2.fillPoly`` call per box, so overlapping boxes never cancel out (even-odd fill).
     """
-    from service.geometry import site_to_agent
-
     length_m, width_m = vehicle_size_m
     x_new, y_new, h_new = history.newest_pose
-    n = len(history)
-    centres = site_to_agent(np.stack([history.x, history.y], axis=1), (x_new, y_new), h_new)  # (n, 2)
-    rel = history.heading - h_new
-    c, s = np.cos(rel)[:, None], np.sin(rel)[:, None]
+    cn, sn = math.cos(h_new), math.sin(h_new)
     hl, hw = 0.5 * length_m, 0.5 * width_m
-    lx = np.array([hl, -hl, -hl, hl])[None, :]
-    ly = np.array([hw, hw, -hw, -hw])[None, :]
-    ax = centres[:, :1] + c * lx - s * ly  # (n, 4) agent frame, metres
-    ay = centres[:, 1:] + s * lx + c * ly
+    corners_m = ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))
     u0, v0 = spec.origin_uv
+    p = spec.pixel_size_m
     shift = 8
     scale = float(1 << shift)
-    u = (u0 - ay / spec.pixel_size_m - 0.5) * scale
-    v = (v0 - ax / spec.pixel_size_m - 0.5) * scale
-    pts_all = np.round(np.stack([u, v], axis=-1)).astype(np.int32)  # (n, 4, 2)
+    # Plain floats (at most history_steps boxes of 4 corners): cheaper than a dozen numpy calls on (n, 4) arrays.
+    boxes = []
+    for x, y, heading in zip(history.x.tolist(), history.y.tolist(), history.heading.tolist()):
+        dx, dy = x - x_new, y - y_new
+        cx, cy = dx * cn + dy * sn, -dx * sn + dy * cn  # box centre, agent frame (geometry.site_to_agent)
+        c, s = math.cos(heading - h_new), math.sin(heading - h_new)
+        box = []
+        for lx, ly in corners_m:
+            ax, ay = cx + c * lx - s * ly, cy + s * lx + c * ly
+            box.append((round((u0 - ay / p - 0.5) * scale), round((v0 - ax / p - 0.5) * scale)))
+        boxes.append(box)
+    pts_all = np.array(boxes, dtype=np.int32).reshape(-1, 4, 1, 2)  # (n, 4, 1, 2) fixed-point pixels
+    n = len(boxes)
     for i in range(n):
-        k_back = n - 1 - i
-        b = max(0.0, 1.0 - k_back * spec.fade_delta)
-        cv2.fillPoly(image, [pts_all[i].reshape(-1, 1, 2)], color=(int(round(255 * b)), 0, 0), lineType=cv2.LINE_8, shift=shift)
+        b = max(0.0, 1.0 - (n - 1 - i) * spec.fade_delta)  # i = n-1 is the newest box
+        cv2.fillPoly(image, [pts_all[i]], color=(int(round(255 * b)), 0, 0), lineType=cv2.LINE_8, shift=shift)
 
 
 def rasterize(

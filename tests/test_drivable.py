@@ -138,3 +138,26 @@ def test_fast_enough(demo: SiteMap) -> None:
     per_agent_ms = (time.perf_counter() - t0) / 3 / n * 1e3
     # ~0.02 ms on an idle core; the bound leaves room for a loaded CI machine.
     assert per_agent_ms < 1.0, per_agent_ms
+
+
+def test_trim_starts_matches_shapely_substring() -> None:
+    """The start trim equals shapely's own substring from skip_m to the end, on random paths."""
+    from shapely.geometry import LineString
+    from shapely.ops import substring
+
+    from service.drivable import _trim_starts
+
+    rng = np.random.default_rng(3)
+    coords = np.cumsum(rng.normal(0.0, 2.0, (200, 13, 2)), axis=1)
+    coords[::7, 1] = coords[::7, 0]  # some zero-length first segments
+    skip = rng.uniform(0.0, 8.0, 200)
+    trimmed, short = _trim_starts(coords, skip)
+    for k in range(200):
+        line = LineString(coords[k])
+        assert short[k] == (line.length <= skip[k])
+        if short[k]:
+            np.testing.assert_array_equal(trimmed[k], coords[k])
+            continue
+        dedup = [trimmed[k][0]] + [p for a, p in zip(trimmed[k][:-1], trimmed[k][1:]) if not np.array_equal(a, p)]
+        ref = np.asarray(substring(line, skip[k], line.length).coords)
+        np.testing.assert_allclose(np.asarray(dedup), ref, atol=1e-9)
