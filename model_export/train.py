@@ -1,6 +1,6 @@
 """Train the MTP network on pre-rendered samples (:mod:`model_export.samples`).
 
-    python -m model_export.train --data DATA/samples/cpu96 --out runs/m5 --modes 5 --budget-min 20
+    python -m model_export.train --data DATA/samples/cpu96 --out runs/m5            # M = 5, 10 epochs
 
 Design points:
 
@@ -13,11 +13,11 @@ Design points:
   when training stops whichever limit bites. ``--schedule constant --lr 1e-4`` reproduces
   the paper (Adam 1e-4, no schedule). With only ``--epochs`` the run is fully deterministic;
   with a time budget the schedule depends on the machine's speed (the price of fairness).
-  Default peak 1e-3 (the Table 1 models were trained with it). On a 64 px proxy (roads:
-  straight/curve/fork, 4000 samples, M = 3, batch 64) 3e-3 did better in a very short run —
-  val minADE after 186 steps 0.89 m (3e-3 cosine) vs 1.65 m (1e-3 cosine); the paper's
-  constant 1e-4 was at 5.4 m after 109 steps where 1e-3 cosine was at 2.7 m — a sweep on the
-  real data is still to do.
+  Default: peak 3e-3, 10 epochs (Table 1's recipe). On the real data (M = 5, cpu96, one epoch
+  each, warm-up + cosine over that epoch, two runs side by side) 3e-3 reached val minADE 0.634 m
+  against 0.692 m for 1e-3 (``runs/probe``); on a 64 px proxy (4000 samples, M = 3) 3e-3 had
+  also beaten 1e-3 (0.89 vs 1.65 m after 186 steps) and the paper's constant 1e-4 was far behind
+  (5.4 m after 109 steps where 1e-3 cosine was at 2.7 m).
 * **Data.** The raster memmap (N, S, S, 3) uint8 is fancy-indexed with sorted random indices
   per batch (sorted ⇒ sequential reads); no workers. No augmentation: a left/right mirror
   would put vehicles on the wrong side of the road (drive side is part of the site rules).
@@ -57,19 +57,19 @@ class TrainConfig:
 
     data: str = ""
     out: str = ""
-    modes: int = 3
+    modes: int = 5  # the shipped default
     width_mult: float = 0.5
     hidden: int = 512
     dropout: float = 0.0
     batch: int = 64
-    lr: float = 1e-3  # see the module docstring
+    lr: float = 3e-3  # see the module docstring
     weight_decay: float = 1e-4
     schedule: str = "cosine"  # "cosine" (warm-up + cosine to final_lr_frac·lr) or "constant"
     warmup_frac: float = 0.03
     final_lr_frac: float = 0.02
     grad_clip: float = 10.0
-    epochs: int | None = None
-    budget_min: float | None = 20.0
+    epochs: int | None = 10  # Table 1's recipe: 10 epochs (~40 min alone on 2 cores, ~55 min two at a time)
+    budget_min: float | None = None
     seed: int = 0
     alpha: float = 1.0
     angle_threshold_deg: float = 5.0
@@ -431,8 +431,8 @@ def _parse(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
     ap.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (AdamW)")
     ap.add_argument("--weight-decay", type=float, default=d.weight_decay)
     ap.add_argument("--schedule", choices=("cosine", "constant"), default=d.schedule)
-    ap.add_argument("--epochs", type=int, default=None)
-    ap.add_argument("--budget-min", type=float, default=d.budget_min, help="wall-clock budget, minutes (0 = none)")
+    ap.add_argument("--epochs", type=int, default=d.epochs, help="epochs (0 = no limit: then give --budget-min)")
+    ap.add_argument("--budget-min", type=float, default=0.0, help="wall-clock budget, minutes (0 = none)")
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--alpha", type=float, default=d.alpha, help="weight of the ADE term")
     ap.add_argument("--angle-threshold", type=float, default=d.angle_threshold_deg, help="degrees")
@@ -454,7 +454,7 @@ def _parse(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
         lr=a.lr,
         weight_decay=a.weight_decay,
         schedule=a.schedule,
-        epochs=a.epochs,
+        epochs=a.epochs if a.epochs and a.epochs > 0 else None,
         budget_min=a.budget_min if a.budget_min and a.budget_min > 0 else None,
         seed=a.seed,
         alpha=a.alpha,
