@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import os
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +13,8 @@ import pytest
 from service.batching import MicroBatcher
 from service.cpu import allowed_cpus, plan_pinning
 from service.settings import Settings
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_plan_off_auto_on() -> None:
@@ -55,3 +59,33 @@ def test_worker_pins_itself() -> None:
         mb.stop()
     assert seen == [target]
     assert os.sched_getaffinity(0) == before  # the caller's thread is untouched
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(allowed_cpus()) < 2, reason="needs Linux and 2 CPUs")
+def test_app_pins_and_gives_the_thread_back(tmp_path: Path) -> None:
+    """MMP_PIN_THREADS=on: predictions still work, the event loop runs on the first CPU, and closing restores it."""
+    from service_helpers import AppClient, body, road_agent, write_fixture_model
+
+    from service.api import create_app
+
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    shutil.copy(REPO / "maps" / "demo-pit.geojson", maps / "demo-pit.geojson")
+    model = write_fixture_model(tmp_path / "fixture.onnx")
+    before = os.sched_getaffinity(0)
+    c = AppClient(create_app(Settings(model_path=model, maps_dir=maps, access_log=False, warmup_runs=1, pin_threads="on")))
+    try:
+        assert c._run(_affinity()) == {allowed_cpus()[0]}  # the event loop's thread
+        r = c.post("/predict", body([road_agent("a", -250.0)]))
+        assert r.status_code == 200, r.text
+        c._run(c.client.aclose())
+        c._run(c._lifespan.__aexit__(None, None, None))  # shutdown: the loop's thread is given its CPUs back
+        assert c._run(_affinity()) == before
+    finally:
+        c.loop.call_soon_threadsafe(c.loop.stop)
+        c._thread.join(10)
+        c.loop.close()
+
+
+async def _affinity() -> set[int]:
+    return os.sched_getaffinity(0)
