@@ -22,6 +22,7 @@ import argparse
 import json
 import math
 import os
+import re
 import signal
 import socket
 import statistics
@@ -75,6 +76,7 @@ def _body(site_id: str, agents: list[dict[str, Any]]) -> bytes:
 
 
 DEFAULT_REQUESTS = REPO / "bench" / "requests" / "pit-000-001.json"
+STAGES = ("validate", "rasterize", "queue", "infer", "filter", "serialize", "/predict")
 
 
 def workload(maps: Path, requests: str) -> tuple[str, list[dict[str, Any]]]:
@@ -221,10 +223,29 @@ def client(url: str, maps: Path, seconds: float, connections: int, requests: str
             c.close()
         return lat
 
+    def stage_sums() -> dict[str, tuple[float, float]]:
+        """(sum s, count) per stage and for the server-side /predict duration, from GET /metrics."""
+        out: dict[str, tuple[float, float]] = {}
+        sums: dict[str, float] = {}
+        for line in httpx.get(url + "/metrics", timeout=10).text.splitlines():
+            m = re.match(r'mmp_(?:stage_duration|http_request_duration)_seconds_(sum|count)\{(?:stage|route)="([^"]+)"', line)
+            if m:
+                key, v = m.group(2), float(line.rsplit(" ", 1)[1])
+                if m.group(1) == "sum":
+                    sums[key] = v
+                else:
+                    out[key] = (sums.get(key, 0.0), v)
+        return out
+
     for name, fn, bodies, max_n in (("agents1", sequential_raw, singles, 3000), ("agents32", sequential_raw, b32s, 1000),
                                     ("agents1_httpx", sequential, singles, 3000)):
+        before = stage_sums()
         lat = fn(bodies, max_n)
-        res[name] = {"n": len(lat), "p50_ms": _pct(lat, 50) * 1e3, "p95_ms": _pct(lat, 95) * 1e3, "p99_ms": _pct(lat, 99) * 1e3}
+        after = stage_sums()
+        res[name] = {"n": len(lat), "p50_ms": _pct(lat, 50) * 1e3, "p95_ms": _pct(lat, 95) * 1e3, "p99_ms": _pct(lat, 99) * 1e3,
+                     "server_mean_ms": {k: (after[k][0] - before.get(k, (0.0, 0.0))[0]) * 1e3
+                                        / max(1.0, after[k][1] - before.get(k, (0.0, 0.0))[1])
+                                        for k in after if k in STAGES}}
     res["modes"] = modes
 
     counts = [0] * connections
@@ -261,14 +282,16 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads, bare and in the service")
     ap.add_argument("--seconds", type=float, default=5.0, help="time bound of each measurement")
     ap.add_argument("--connections", type=int, default=4, help="concurrent connections at saturation")
-    ap.add_argument("--pin-threads", choices=("auto", "on", "off"), default="on",
-                    help="MMP_PIN_THREADS for the server (default on: the bench has the machine to itself)")
+    ap.add_argument("--client-cpu", type=int, default=-1,
+                    help="pin the client process to this CPU (default -1: not pinned)")
     ap.add_argument("--requests", default=str(DEFAULT_REQUESTS),
                     help="agents to send: a file of bench/make_requests.py (default: recorded histories on a test "
                          "site) or 'random' (random drivable pixels, random headings, straight 3 s histories)")
     ap.add_argument("--client", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.client:
+        if args.client_cpu >= 0 and hasattr(os, "sched_setaffinity"):
+            os.sched_setaffinity(0, {args.client_cpu})
         print(json.dumps(client(args.client, args.maps, args.seconds, args.connections, args.requests)))
         return 0
     if not args.model.is_file():
@@ -278,8 +301,7 @@ def main() -> int:
     port = _free_port()
     env = dict(os.environ, MMP_MODEL_PATH=str(args.model), MMP_MAPS_DIR=str(args.maps), MMP_HOST="127.0.0.1",
                MMP_PORT=str(port), MMP_ORT_INTRA_OP_THREADS=str(args.threads), MMP_ACCESS_LOG="false",
-               MMP_LOG_LEVEL="warning", MMP_DRAIN_DELAY_S="0",
-               MMP_PIN_THREADS=args.pin_threads)
+               MMP_LOG_LEVEL="warning", MMP_DRAIN_DELAY_S="0")
     server = subprocess.Popen([sys.executable, "-m", "service"], cwd=str(REPO), env=env)
     url = f"http://127.0.0.1:{port}"
     try:
@@ -301,7 +323,7 @@ def main() -> int:
             time.sleep(0.2)
         out = subprocess.run(
             [sys.executable, __file__, "--client", url, "--maps", str(args.maps), "--seconds", str(args.seconds),
-             "--connections", str(args.connections), "--requests", args.requests],
+             "--connections", str(args.connections), "--requests", args.requests, "--client-cpu", str(args.client_cpu)],
             check=True, capture_output=True, text=True, timeout=20 * args.seconds + 120,
         )
         svc = json.loads(out.stdout)
@@ -315,7 +337,7 @@ def main() -> int:
     ratio = svc["saturation"]["agents_s"] / bare["throughput_b32_agents_s"]
     gap = svc["agents1"]["p50_ms"] - bare["batch1_ms"]
     print(f"model {args.model.name}, onnxruntime intra-op threads {args.threads}, {os.cpu_count()} CPUs, "
-          f"MMP_PIN_THREADS={args.pin_threads}")
+          f"client on CPU {args.client_cpu if args.client_cpu >= 0 else 'any'}")
     md = svc["modes"]
     print(f"workload: {args.requests if args.requests == 'random' else Path(args.requests).name}; "
           f"{md['drivable']} of {md['total']} returned modes drivable ({md['drivable'] / max(1, md['total']):.0%})")
@@ -325,6 +347,8 @@ def main() -> int:
         r = svc[k]
         print(f"service {label} request latency  p50 {r['p50_ms']:.2f} ms  p95 {r['p95_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms"
               f"  (n={r['n']})")
+    sm = svc["agents1"]["server_mean_ms"]
+    print("  server side, 1-agent requests (mean ms): " + "  ".join(f"{k} {sm[k]:.3f}" for k in STAGES if k in sm))
     sat = svc["saturation"]
     print(f"service throughput at saturation ({sat['connections']} connections x 32 agents): {sat['agents_s']:.0f} agents/s"
           f" (non-200: {sat['non_200']})")

@@ -38,7 +38,6 @@ from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import __version__
-from service.cpu import allowed_cpus, pin_current_thread, plan_pinning
 from service.errors import Forbidden, ReloadFailed, RequestInvalid, TooLarge, Unauthorized, Unavailable, UnknownSite
 from service.maps import MapError, load_maps_dir
 from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
@@ -515,12 +514,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         res = resources if resources is not None else await asyncio.to_thread(load_resources, settings)
-        loop_cpus, infer_cpus = plan_pinning(settings.pin_threads)
-        unpinned = allowed_cpus()
-        if loop_cpus is not None:  # before the predictor exists: its preparation threads inherit the event loop's CPUs
-            pin_current_thread(loop_cpus)
-            log.info("threads pinned", extra={"event_loop_cpus": sorted(loop_cpus), "inference_cpus": sorted(infer_cpus or ())})
-        predictor = Predictor(res, settings, state.metrics, infer_cpus=infer_cpus)
+        predictor = Predictor(res, settings, state.metrics)
         predictor.start()
         state.predictor = predictor
 
@@ -552,8 +546,6 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
             except (asyncio.CancelledError, Exception):  # a failed warm-up was logged by the task
                 pass
             await asyncio.to_thread(predictor.close)
-            if loop_cpus is not None and unpinned:  # an app run in-process (tests, embedding) gives its thread back
-                pin_current_thread(set(unpinned))
             log.info("stopped")
 
     app = FastAPI(

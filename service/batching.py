@@ -90,7 +90,6 @@ class MicroBatcher:
         max_queue_agents: int,
         on_batch: Callable[[int, float], None] | None = None,
         name: str = "mmp-infer",
-        cpus: set[int] | None = None,
     ) -> None:
         if max_batch < 1 or max_queue_agents < 1 or max_wait_s < 0:
             raise ValueError(f"max_batch {max_batch}, max_queue_agents {max_queue_agents} must be >= 1, max_wait_s >= 0")
@@ -100,7 +99,6 @@ class MicroBatcher:
         self.max_queue_agents = max_queue_agents
         self._on_batch = on_batch
         self._name = name
-        self._cpus = cpus  # the worker pins itself to these (service.cpu), None = wherever the scheduler likes
         self._cond = threading.Condition()
         self._queue: deque[_Job] = deque()
         self._queued_agents = 0
@@ -223,10 +221,6 @@ class MicroBatcher:
         return jobs
 
     def _worker(self) -> None:
-        if self._cpus is not None:
-            from service.cpu import pin_current_thread
-
-            pin_current_thread(self._cpus)
         while True:
             with self._cond:
                 jobs = self._take()

@@ -156,8 +156,7 @@ def parse_request(body: bytes) -> PredictRequest:
 class Predictor:
     """Owns the model, the sites, the batcher and the preparation threads for one app."""
 
-    def __init__(self, resources: Resources, settings: Settings, metrics: ServiceMetrics,
-                 infer_cpus: set[int] | None = None) -> None:
+    def __init__(self, resources: Resources, settings: Settings, metrics: ServiceMetrics) -> None:
         self.model = resources.model
         self.sites = resources.sites
         self.settings = settings
@@ -175,7 +174,6 @@ class Predictor:
             max_wait_s=settings.max_wait_s,
             max_queue_agents=settings.max_queue_agents,
             on_batch=self._on_batch,
-            cpus=infer_cpus,
         )
         self.executor = ThreadPoolExecutor(max_workers=settings.prepare_threads, thread_name_prefix="mmp-prep")
         metrics.model_info.set(1, name=md.name, version=md.version, sha256=self.model.sha256)

@@ -37,14 +37,6 @@ class Settings(BaseSettings):
         default=1, ge=1, le=64,
         description="onnxruntime intra-op threads (it ignores container CPU limits: set it explicitly).",
     )
-    pin_threads: Literal["auto", "on", "off"] = Field(
-        default="auto",
-        description="Pin the event loop (and the preparation threads) to the first allowed CPU and the inference worker "
-        "to the others, so the model's working set does not evict the request path's from the same core (about "
-        "-0.5 ms on a 1-agent request on 2 cores). 'auto' pins only when the process was given a dedicated CPU set "
-        "(its affinity is a strict subset of the machine: Kubernetes' static CPU manager, docker --cpuset-cpus, "
-        "taskset); 'on' also pins on a machine of its own; 'off' never (several replicas sharing cores).",
-    )
     prepare_threads: int = Field(
         default=2, ge=1, le=64,
         description="Worker threads that parse, validate, rasterize, filter and serialize requests.",
