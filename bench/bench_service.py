@@ -1,6 +1,6 @@
 """Benchmark of the prediction service against bare onnxruntime on the same model (not a test).
 
-    python bench/bench_service.py [--model models/default.onnx] [--maps maps] [--threads 1] [--seconds 5]
+    python bench/bench_service.py [--model models/default.onnx] [--maps maps] [--threads 1] [--seconds 5] [--starts 3]
 
 1. Bare onnxruntime (same file, same thread settings as the service): time per agent at batch 1
    and batch 32, on real rasters of the sample site.
@@ -9,8 +9,18 @@
    (latency p50/p95/p99) from a minimal raw-socket HTTP/1.1 client, the 1-agent case again from
    httpx (what a Python client pays on top), then several connections sending 32-agent requests back to back
    (throughput at saturation, agents/s). Every loop is bounded in count and in time.
-3. Prints the figures, the ratio of service throughput to bare onnxruntime throughput at
-   batch 32, and whether the targets hold (ratio ≥ 0.8; 1-agent p50 within 2 ms of bare batch 1).
+3. Repeats step 2 with ``--starts`` fresh servers (default 3) and reports the start whose 1-agent
+   p50 is the median: on the 2-core development VM some server processes run every stage,
+   onnxruntime included, ~15 % slower for their whole life (p50 3.85 against 3.3 ms), so one
+   start is not a measurement.
+4. Prints the figures, the server's own per-stage means for the 1-agent phase (from
+   ``/metrics``), the ratio of service throughput to bare onnxruntime throughput at batch 32,
+   and whether the targets hold (ratio ≥ 0.8; 1-agent p50 within 2 ms of bare batch 1).
+
+Workload (``--requests``): by default ``bench/requests/pit-000-001.json``, 64 recorded 2.5 s
+histories (10 Hz) of the generator's drivers on a test-split site (``bench/make_requests.py``);
+``random`` drops agents on random drivable pixels with random headings instead (most of their
+modes leave the road, which exercises the filter's slow path).
 
 The client shares the machine's cores with the server: on a small machine its own CPU use
 lowers the measured throughput.
@@ -112,7 +122,7 @@ def bare_onnxruntime(model_path: Path, maps: Path, threads: int, seconds: float,
         r, s = np.ascontiguousarray(rasters[:b]), np.ascontiguousarray(states[:b])
         for _ in range(5):
             model.run(r, s)
-        times = []
+        times: list[float] = []
         t_end = time.perf_counter() + seconds
         while len(times) < max_runs and time.perf_counter() < t_end:
             t0 = time.perf_counter()
@@ -187,7 +197,7 @@ def client(url: str, maps: Path, seconds: float, connections: int, requests: str
                 modes["drivable"] += bool(m["drivable"])
 
     def sequential(bodies: list[bytes], max_n: int) -> list[float]:
-        lat = []
+        lat: list[float] = []
         with httpx.Client(base_url=url, timeout=30.0) as c:
             for i in range(20):
                 c.post("/predict", content=bodies[i % len(bodies)], headers=headers).raise_for_status()
@@ -210,7 +220,7 @@ def client(url: str, maps: Path, seconds: float, connections: int, requests: str
                 if status != 200:
                     raise RuntimeError(f"POST /predict answered {status}: {data[:200]!r}")
                 count_modes(data)
-            lat = []
+            lat: list[float] = []
             t_end = time.perf_counter() + seconds
             while len(lat) < max_n and time.perf_counter() < t_end:
                 raw = raws[len(lat) % len(raws)]
@@ -287,6 +297,9 @@ def main() -> int:
     ap.add_argument("--requests", default=str(DEFAULT_REQUESTS),
                     help="agents to send: a file of bench/make_requests.py (default: recorded histories on a test "
                          "site) or 'random' (random drivable pixels, random headings, straight 3 s histories)")
+    ap.add_argument("--starts", type=int, default=3,
+                    help="fresh server starts (default 3; the one with the median 1-agent p50 is reported): on this VM "
+                         "a server process now and then runs every stage ~15 %% slower for its whole life")
     ap.add_argument("--client", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.client:
@@ -298,46 +311,22 @@ def main() -> int:
         print(f"error: model file not found: {args.model}", file=sys.stderr)
         return 2
     bare = bare_onnxruntime(args.model, args.maps, args.threads, args.seconds, args.requests)
-    port = _free_port()
-    env = dict(os.environ, MMP_MODEL_PATH=str(args.model), MMP_MAPS_DIR=str(args.maps), MMP_HOST="127.0.0.1",
-               MMP_PORT=str(port), MMP_ORT_INTRA_OP_THREADS=str(args.threads), MMP_ACCESS_LOG="false",
-               MMP_LOG_LEVEL="warning", MMP_DRAIN_DELAY_S="0")
-    server = subprocess.Popen([sys.executable, "-m", "service"], cwd=str(REPO), env=env)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        import httpx
-
-        deadline = time.monotonic() + 120
-        while True:
-            if server.poll() is not None:
-                print(f"error: server exited with {server.returncode}", file=sys.stderr)
-                return 1
-            try:
-                if httpx.get(url + "/health/ready", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                print("error: server not ready after 120 s", file=sys.stderr)
-                return 1
-            time.sleep(0.2)
-        out = subprocess.run(
-            [sys.executable, __file__, "--client", url, "--maps", str(args.maps), "--seconds", str(args.seconds),
-             "--connections", str(args.connections), "--requests", args.requests, "--client-cpu", str(args.client_cpu)],
-            check=True, capture_output=True, text=True, timeout=20 * args.seconds + 120,
-        )
-        svc = json.loads(out.stdout)
-    finally:
-        server.send_signal(signal.SIGTERM)
-        try:
-            server.wait(30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait()
+    runs = []
+    for start in range(args.starts):
+        one = run_service(args)
+        if one is None:
+            return 1
+        runs.append(one)
+        if args.starts > 1:
+            print(f"  start {start + 1}/{args.starts}: 1-agent p50 {one['agents1']['p50_ms']:.2f} ms, "
+                  f"{one['saturation']['agents_s']:.0f} agents/s at saturation", flush=True)
+    # The run whose 1-agent p50 is the median of the starts (the upper median for an even count) is reported whole.
+    svc = sorted(runs, key=lambda r: r["agents1"]["p50_ms"])[len(runs) // 2]
     ratio = svc["saturation"]["agents_s"] / bare["throughput_b32_agents_s"]
     gap = svc["agents1"]["p50_ms"] - bare["batch1_ms"]
     print(f"model {args.model.name}, onnxruntime intra-op threads {args.threads}, {os.cpu_count()} CPUs, "
-          f"client on CPU {args.client_cpu if args.client_cpu >= 0 else 'any'}")
+          f"client on CPU {args.client_cpu if args.client_cpu >= 0 else 'any'}, "
+          f"{args.starts} server start(s), the median one reported")
     md = svc["modes"]
     print(f"workload: {args.requests if args.requests == 'random' else Path(args.requests).name}; "
           f"{md['drivable']} of {md['total']} returned modes drivable ({md['drivable'] / max(1, md['total']):.0%})")
@@ -354,7 +343,51 @@ def main() -> int:
           f" (non-200: {sat['non_200']})")
     print(f"throughput ratio service / bare batch-32: {ratio:.2f}  (target >= 0.8: {'met' if ratio >= 0.8 else 'NOT met'})")
     print(f"1-agent p50 - bare batch-1: {gap:.2f} ms  (target <= 2 ms: {'met' if gap <= 2.0 else 'NOT met'})")
+    if args.starts > 1:
+        gaps = sorted(r["agents1"]["p50_ms"] - bare["batch1_ms"] for r in runs)
+        print(f"  1-agent p50 - bare batch-1 over the {args.starts} starts: " + ", ".join(f"{g:.2f}" for g in gaps) + " ms")
     return 0
+
+
+def run_service(args: argparse.Namespace) -> dict[str, Any] | None:
+    """Start ``python -m service`` on a free port, run the client process against it, stop it; None on failure."""
+    import httpx
+
+    port = _free_port()
+    env = dict(os.environ, MMP_MODEL_PATH=str(args.model), MMP_MAPS_DIR=str(args.maps), MMP_HOST="127.0.0.1",
+               MMP_PORT=str(port), MMP_ORT_INTRA_OP_THREADS=str(args.threads), MMP_ACCESS_LOG="false",
+               MMP_LOG_LEVEL="warning", MMP_DRAIN_DELAY_S="0")
+    server = subprocess.Popen([sys.executable, "-m", "service"], cwd=str(REPO), env=env)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            if server.poll() is not None:
+                print(f"error: server exited with {server.returncode}", file=sys.stderr)
+                return None
+            try:
+                if httpx.get(url + "/health/ready", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                print("error: server not ready after 120 s", file=sys.stderr)
+                return None
+            time.sleep(0.2)
+        out = subprocess.run(
+            [sys.executable, __file__, "--client", url, "--maps", str(args.maps), "--seconds", str(args.seconds),
+             "--connections", str(args.connections), "--requests", args.requests, "--client-cpu", str(args.client_cpu)],
+            check=True, capture_output=True, text=True, timeout=20 * args.seconds + 120,
+        )
+        result: dict[str, Any] = json.loads(out.stdout)
+        return result
+    finally:
+        server.send_signal(signal.SIGTERM)
+        try:
+            server.wait(30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
 
 
 if __name__ == "__main__":
