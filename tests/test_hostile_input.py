@@ -181,7 +181,12 @@ def test_hostile_bodies(live: Live) -> None:
     for what, content, headers in _hostile_bodies():
         for path in ("/predict", "/v1/render"):
             r = live.http.post(path, content=content, headers={**headers, **auth})
-            _check(r, f"{what} -> {path}")
+            if what == "garbage content type" and r.status_code == 400:
+                # DEL (0x7f) is not allowed in a header value (RFC 9110 field-vchar): uvicorn's C parser (httptools)
+                # refuses the message itself before the app sees it; the pure-Python h11 passes it on (then 415).
+                assert r.text == "Invalid HTTP request received.", r.text
+            else:
+                _check(r, f"{what} -> {path}")
             statuses[f"{what} {path}"] = r.status_code
     # the refusals say what was wrong
     assert statuses["10 000 agents /predict"] == 413
