@@ -45,6 +45,13 @@ def site_to_agent(points_xy_m: npt.ArrayLike, origin_xy_m: npt.ArrayLike, headin
     return np.stack([x, y], axis=-1)
 
 
+def site_to_agent_xy(x_m: float, y_m: float, origin_x_m: float, origin_y_m: float, heading_rad: float) -> tuple[float, float]:
+    """:func:`site_to_agent` for one point in plain floats (the same arithmetic, for per-point loops)."""
+    dx, dy = x_m - origin_x_m, y_m - origin_y_m
+    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    return dx * c + dy * s, -dx * s + dy * c
+
+
 def agent_to_site(points_xy_m: npt.ArrayLike, origin_xy_m: npt.ArrayLike, heading_rad: float) -> FloatArray:
     """Inverse of :func:`site_to_agent`: agent-frame points (..., 2) back to the site frame."""
     p = np.asarray(points_xy_m, dtype=np.float64)

@@ -200,9 +200,10 @@ def draw_history(
     The box K steps back (K = 0 newest) is red (255·b, 0, 0), b = max(0, 1 − K·δ). One
     ``cv2.fillPoly`` call per box, so overlapping boxes never cancel out (even-odd fill).
     """
+    from service.geometry import site_to_agent_xy
+
     length_m, width_m = vehicle_size_m
     x_new, y_new, h_new = history.newest_pose
-    cn, sn = math.cos(h_new), math.sin(h_new)
     hl, hw = 0.5 * length_m, 0.5 * width_m
     corners_m = ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))
     u0, v0 = spec.origin_uv
@@ -212,8 +213,7 @@ def draw_history(
     # Plain floats (at most history_steps boxes of 4 corners): cheaper than a dozen numpy calls on (n, 4) arrays.
     boxes = []
     for x, y, heading in zip(history.x.tolist(), history.y.tolist(), history.heading.tolist()):
-        dx, dy = x - x_new, y - y_new
-        cx, cy = dx * cn + dy * sn, -dx * sn + dy * cn  # box centre, agent frame (geometry.site_to_agent)
+        cx, cy = site_to_agent_xy(x, y, x_new, y_new, h_new)  # box centre, agent frame
         c, s = math.cos(heading - h_new), math.sin(heading - h_new)
         box = []
         for lx, ly in corners_m:

@@ -52,3 +52,14 @@ def test_box_corners_and_wrap() -> None:
     np.testing.assert_allclose(c, [[2, 1], [-2, 1], [-2, -1], [2, -1]])
     assert wrap_angle(3 * math.pi) == pytest.approx(-math.pi)
     assert wrap_angle(0.5) == pytest.approx(0.5)
+
+
+def test_site_to_agent_xy_matches_the_array_form() -> None:
+    import numpy as np
+
+    from service.geometry import site_to_agent, site_to_agent_xy
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        p, o, h = rng.normal(0, 100, 2), rng.normal(0, 100, 2), float(rng.uniform(-4, 4))
+        assert site_to_agent_xy(p[0], p[1], o[0], o[1], h) == tuple(site_to_agent(p, o, h).tolist())
