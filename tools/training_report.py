@@ -17,23 +17,42 @@ from typing import Any
 
 
 def read_log(path: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    start: dict[str, Any] = {}
-    epochs: list[dict[str, Any]] = []
+    """(the first leg's start record, with ``legs`` added: every start/resume record; the epoch records).
+
+    A resumed run logs one ``resume`` record per leg; a leg that found nothing to do (its epochs already
+    spent) is left out of ``legs``. Epoch records are de-duplicated by epoch number, the last one winning.
+    """
+    legs: list[dict[str, Any]] = []
+    by_epoch: dict[int, dict[str, Any]] = {}
     for line in path.read_text().splitlines():
         rec = json.loads(line)
-        if rec.get("event") == "start":
-            start = rec  # the last start wins (a resumed run logs one per leg)
+        if rec.get("event") in ("start", "resume"):
+            legs.append(rec)
+        elif rec.get("event") == "end" and str(rec.get("reason", "")).startswith("nothing to do") and legs:
+            legs.pop()
         elif rec.get("event") == "epoch":
-            epochs.append(rec)
-    return start, epochs
+            by_epoch[int(rec["epoch"])] = rec
+    start = dict(legs[0]) if legs else {}
+    start["legs"] = legs
+    return start, [by_epoch[k] for k in sorted(by_epoch)]
 
 
 def _recipe(start: dict[str, Any]) -> str:
     c = start.get("train_config", {})
     preset = Path(c.get("data", "")).name or "?"
+    legs = start.get("legs", [])
+    if len(legs) > 1:
+        parts = [f"epochs {legs[0]['train_config'].get('epochs')} ({legs[0]['train_config'].get('threads')} thread(s))"]
+        for leg in legs[1:]:
+            lc = leg["train_config"]
+            parts.append(f"resumed at epoch {leg.get('epoch')} with --epochs {lc.get('epochs')} "
+                         f"({lc.get('threads')} thread(s); the lr follows the {lc.get('epochs')}-epoch cosine from there)")
+        schedule = "; ".join(parts)
+    else:
+        schedule = f"epochs {c.get('epochs')}, {c.get('threads')} thread(s)"
     return (f"preset `{preset}`, M = {c.get('modes')}, width {c.get('width_mult')}, hidden {c.get('hidden')}, "
-            f"batch {c.get('batch')}, AdamW peak lr {c.get('lr'):g} {c.get('schedule')}, "
-            f"epochs {c.get('epochs')}, seed {c.get('seed')}, {c.get('threads')} thread(s)")
+            f"batch {c.get('batch')}, AdamW peak lr {c.get('lr'):g} {c.get('schedule')}, seed {c.get('seed')}, "
+            f"{schedule}")
 
 
 def main() -> int:
