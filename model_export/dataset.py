@@ -293,6 +293,7 @@ def build_samples(
         "stride_s": cfg.stride_s,
         "seed": seed,
         "sites": splits,
+        "drive_side": {name: sites[name].drive_side for part in splits.values() for name in part},
         "vehicle_types": list(VEHICLE_TYPES),
         "manoeuvres": list(MANOEUVRES),
         "counts": counts,

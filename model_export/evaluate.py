@@ -35,8 +35,9 @@ import numpy.typing as npt
 
 from model_export import metrics
 from model_export.baselines import constant_velocity, ekf_ctra
-from model_export.samples import MANOEUVRES, SampleSet
+from model_export.samples import MANOEUVRES, SampleSet, model_inputs
 from service.drivable import filter_modes
+from service.drive_side import mirror_agent_xy
 from service.geometry import agent_to_site_batch
 from service.maps import SiteMap, load_maps_dir
 from service.render import draw_modes, encode_png
@@ -54,20 +55,27 @@ class Prediction:
     probs: npt.NDArray[np.float64]
 
 
-def predict_model(path: Path, ds: SampleSet, batch: int = 128) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """Run a ``.onnx`` file (through the service's loader) or a torch checkpoint over ``ds``."""
+def predict_model(
+    path: Path, ds: SampleSet, batch: int = 128, drive_side: str | None = "model"
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Run a ``.onnx`` file (through the service's loader) or a torch checkpoint over ``ds``, in the real world.
+
+    ``drive_side``: the traffic side the model is fed, "model" = its own (ONNX metadata, checkpoint config);
+    samples from other-side sites go in mirrored and come out mirrored back, as in the service.
+    """
     if path.suffix == ".onnx":
         from service.model import load_model
 
         lm = load_model(path, intra_op_threads=2)
         if lm.metadata.raster_spec != ds.spec:
             raise ValueError(f"{path}: raster spec {lm.metadata.raster_spec.name} differs from the data's {ds.spec.name}")
+        mirror = ds.mirror_mask(lm.metadata.drive_side if drive_side == "model" else drive_side)
         trajs, probs = [], []
         for i in range(0, len(ds), batch):
-            j = min(len(ds), i + batch)
-            t, p = lm.session.run(["trajectories", "probabilities"], {
-                "raster": np.ascontiguousarray(ds.rasters[i:j]), "state": ds.arrays["state"][i:j].astype(np.float32)})
-            trajs.append(t)
+            idx = np.arange(i, min(len(ds), i + batch))
+            raster, state, mask = model_inputs(ds, idx, mirror)
+            t, p = lm.session.run(["trajectories", "probabilities"], {"raster": raster, "state": state})
+            trajs.append(mirror_agent_xy(t, mask) if mask is not None else t)
             probs.append(p)
         return np.concatenate(trajs).astype(np.float64), np.concatenate(probs).astype(np.float64)
     import torch
@@ -79,7 +87,7 @@ def predict_model(path: Path, ds: SampleSet, batch: int = 128) -> tuple[npt.NDAr
     model, cfg, _ = load_checkpoint(path)
     if cfg.raster_size_px != ds.spec.size_px:
         raise ValueError(f"{path}: trained on {cfg.raster_size_px} px rasters, the data has {ds.spec.size_px} px")
-    t, p = predict(model, ds, batch=batch)
+    t, p = predict(model, ds, batch=batch, drive_side=drive_side)
     return t.astype(np.float64), p.astype(np.float64)
 
 
@@ -141,6 +149,20 @@ def per_manoeuvre(pred: Prediction, gt: npt.NDArray[np.float64], man: npt.NDArra
     return out
 
 
+def per_drive_side(pred: Prediction, gt: npt.NDArray[np.float64], sides: npt.NDArray[np.str_]) -> dict[str, dict[str, float]]:
+    """minADE / minFDE / miss rate on the samples of right-hand and of left-hand sites."""
+    ade = metrics.min_ade(pred.traj, gt)
+    fde = metrics.min_fde(pred.traj, gt)
+    miss = metrics.miss_rate(pred.traj, gt, MISS_THRESHOLD_M)
+    out: dict[str, dict[str, float]] = {}
+    for side in ("right", "left"):
+        sel = sides == side
+        if sel.any():
+            out[side] = {"minADE": float(ade[sel].mean()), "minFDE": float(fde[sel].mean()), "miss_rate": float(miss[sel].mean()),
+                         "samples": int(sel.sum())}
+    return out
+
+
 def figures(preds: list[Prediction], ds: SampleSet, oks: dict[str, npt.NDArray[np.bool_]], out_dir: Path,
             n_fig: int = 6, seed: int = 0) -> list[str]:
     """Paper-style panels: per sample, one panel per method (raster, ground truth green, modes by probability)."""
@@ -182,10 +204,13 @@ def _plot(rows: list[dict[str, Any]], path: Path) -> None:
     plt.close(fig)
 
 
-def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path, max_samples: int | None = None) -> dict[str, Any]:
+def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path, max_samples: int | None = None,
+             drive_side: str | None = "model") -> dict[str, Any]:
+    """Table 1 on the test split; ``drive_side`` as in :func:`predict_model` (applies to every model)."""
     ds = SampleSet.load(data / "samples" / preset, "test")
     if max_samples is not None and max_samples < len(ds):
-        ds = SampleSet(ds.split, ds.spec, ds.meta, {k: v[:max_samples] for k, v in ds.arrays.items()}, ds.rasters[:max_samples])
+        ds = SampleSet(ds.split, ds.spec, ds.meta, {k: v[:max_samples] for k, v in ds.arrays.items()}, ds.rasters[:max_samples],
+                       ds.folder)
     site_names = list(ds.meta["sites"]["test"])
     sites = load_maps_dir(data / "maps")
     gt = ds.arrays["future"].astype(np.float64)
@@ -196,14 +221,17 @@ def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path,
         Prediction("constant_velocity", constant_velocity(hist, ds.arrays["pose"], h_steps, step), np.ones((len(ds), 1))),
     ]
     for name, path in models.items():
-        traj, probs = predict_model(path, ds)
+        traj, probs = predict_model(path, ds, drive_side=drive_side)
         preds.append(Prediction(name, traj, probs))
-    rows, breakdown, oks = [], {}, {}
+    rows, breakdown, oks, by_side = [], {}, {}, {}
+    site_sides = ds.site_drive_sides()
+    sample_sides = np.array([site_sides[i] for i in ds.arrays["site"].astype(np.int64)], dtype=str)
     for p in preds:
         ok, filt, failed = offroad(p, ds, sites, site_names)
         oks[p.method] = ok
         rows.append(table_row(p, gt, ok, filt, failed))
         breakdown[p.method] = per_manoeuvre(p, gt, ds.arrays["manoeuvre"])
+        by_side[p.method] = per_drive_side(p, gt, sample_sides)
     report_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = report_dir / "figures"
     fig_files = figures([p for p in preds if p.method in ("ekf", "mtp_m2", "mtp_m3", "mtp_m5")] or preds, ds, oks, fig_dir)
@@ -222,7 +250,8 @@ def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path,
         checks["minFDE_falls_with_M"] = all(a["minFDE"] > b["minFDE"] for a, b in zip(mtp, mtp[1:]))
     result = {"split": "test", "test_sites": site_names, "dataset_hash": ds.meta.get("dataset_hash", ""),
               "raster_preset": ds.spec.name, "miss_threshold_m": MISS_THRESHOLD_M, "rows": rows,
-              "per_manoeuvre": breakdown, "checks": checks, "models": {k: str(v) for k, v in models.items()}}
+              "per_manoeuvre": breakdown, "checks": checks, "models": {k: str(v) for k, v in models.items()},
+              "drive_side": drive_side, "test_site_drive_sides": dict(zip(site_names, site_sides)), "per_drive_side": by_side}
     (report_dir / "evaluation.json").write_text(json.dumps(result, indent=2))
     (report_dir / "evaluation.md").write_text(_markdown(result, fig_files))
     return result
@@ -248,6 +277,15 @@ def _markdown(res: dict[str, Any], figs: list[str]) -> str:
         cells = [f"{d[g]['minADE']:.2f} / {d[g]['minFDE']:.2f} / {d[g]['miss_rate']:.2f} ({d[g]['samples']})" if g in d else "–"
                  for g in ("straight", "turns", "stops")]
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    sides = res.get("test_site_drive_sides", {})
+    lines += ["", "## Per drive side (minADE / minFDE / miss rate, samples)", "",
+              "Left-hand test sites: " + (", ".join(k for k, v in sides.items() if v == "left") or "none") + ". Models are fed "
+              + ("their own drive side (other-side sites mirrored, as the service does)" if res.get("drive_side") == "model" else
+                 f"drive side `{res.get('drive_side')}`") + ".", "", "| method | right-hand sites | left-hand sites |", "|---|---|---|"]
+    for m, d in res.get("per_drive_side", {}).items():
+        cells = [f"{d[g]['minADE']:.2f} / {d[g]['minFDE']:.2f} / {d[g]['miss_rate']:.2f} ({d[g]['samples']})" if g in d else "–"
+                 for g in ("right", "left")]
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
     lines += ["", "## Figures", "", "Raster the model saw; ground truth green; modes blue, darker = likelier (probability at the end); "
               "dashed orange with a cross = mode the drivable filter zeroes.", ""]
     lines += [f"![{f}](figures/{f})" for f in figs]
@@ -261,6 +299,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--model", action="append", default=[], help="NAME=PATH (.pt checkpoint or .onnx), e.g. mtp_m5=models/default.onnx")
     ap.add_argument("--out", type=Path, default=Path("reports"))
     ap.add_argument("--max-samples", type=int, default=None)
+    ap.add_argument("--drive-side", choices=("model", "right", "left", "none"), default="model",
+                    help="traffic side the models are fed (other-side sites mirrored, as the service does): 'model' = "
+                         "each model's own (ONNX metadata, checkpoint config); 'none' = every sample as rendered")
     args = ap.parse_args(argv)
     models: dict[str, Path] = {}
     for spec in args.model:
@@ -268,7 +309,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not path:
             ap.error(f"--model {spec!r} must be NAME=PATH")
         models[name] = Path(path)
-    res = evaluate(args.data, args.preset, models, args.out, args.max_samples)
+    side = None if args.drive_side == "none" else args.drive_side
+    res = evaluate(args.data, args.preset, models, args.out, args.max_samples, drive_side=side)
     for r in res["rows"]:
         print(f"{r['method']:18s} minADE {r['minADE']:.3f}  minFDE {r['minFDE']:.3f}  miss {r['miss_rate']:.3f}  "
               f"brier {r['brier_minFDE']:.3f}  offroad raw {r['offroad_modes_raw']:.2%} filtered {r['offroad_modes_filtered']:.2%}")

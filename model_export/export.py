@@ -34,7 +34,8 @@ import torch
 
 from model_export import metrics
 from model_export.network import INPUT_NAMES, OUTPUT_NAMES, MTPNet, load_checkpoint
-from model_export.samples import SampleSet
+from model_export.samples import SampleSet, model_inputs
+from service.drive_side import mirror_agent_xy
 from service.model import LoadedModel, ModelMetadata, attach_metadata, load_model
 from service.raster import RasterSpec
 
@@ -63,8 +64,12 @@ def export_onnx(model: MTPNet, path: Path, spec: RasterSpec, opset: int = 17) ->
 def build_metadata(
     model: MTPNet, spec: RasterSpec, data_meta: dict[str, Any], *, name: str, version: str,
     evaluation: dict[str, Any] | None = None, quantization: dict[str, Any] | None = None, train_extra: dict[str, Any] | None = None,
+    drive_side: str | None = "model",
 ) -> ModelMetadata:
+    """``drive_side``: the metadata's (what the service feeds the model); "model" = the checkpoint's ``config.drive_side``."""
     cfg = model.config
+    side = cfg.drive_side if drive_side == "model" else drive_side
+    network = {**cfg.to_dict(), "drive_side": side}
     counts = data_meta.get("counts", {})
     training = {
         "dataset_hash": data_meta.get("dataset_hash", ""),
@@ -76,7 +81,8 @@ def build_metadata(
         training["training_run"] = train_extra
     return ModelMetadata.create(
         name=name, version=version, raster_spec=spec, modes=cfg.modes, horizon_steps=cfg.horizon_steps, step_s=cfg.step_s,
-        training_data=training, evaluation=evaluation or {}, quantization=quantization, network=cfg.to_dict(),
+        training_data=training, evaluation=evaluation or {}, quantization=quantization, network=network,
+        drive_side=side,  # type: ignore[arg-type]  # checked by ModelMetadata
     )
 
 
@@ -92,14 +98,18 @@ def write_model(onnx_plain: Path, out: Path, metadata: ModelMetadata) -> LoadedM
     return load_model(out, intra_op_threads=2)
 
 
-def ort_predict(lm: LoadedModel, ds: SampleSet, n: int, batch: int = 64) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-    """Run the loaded ONNX model on the first ``n`` samples of ``ds``."""
+def ort_predict(
+    lm: LoadedModel, ds: SampleSet, n: int, batch: int = 64, canonicalise: bool = True
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """Run the loaded ONNX model on the first ``n`` samples of ``ds``: with ``canonicalise`` as the service
+    does (samples of sites on the other side than the metadata's ``drive_side`` mirrored in and out), else raw."""
+    mirror = ds.mirror_mask(lm.metadata.drive_side) if canonicalise else None
     trajs, probs = [], []
     for i in range(0, n, batch):
-        j = min(n, i + batch)
-        out = lm.session.run(["trajectories", "probabilities"], {
-            "raster": np.ascontiguousarray(ds.rasters[i:j]), "state": np.ascontiguousarray(ds.arrays["state"][i:j], dtype=np.float32)})
-        trajs.append(out[0])
+        idx = np.arange(i, min(n, i + batch))
+        raster, state, mask = model_inputs(ds, idx, mirror)
+        out = lm.session.run(["trajectories", "probabilities"], {"raster": raster, "state": state})
+        trajs.append(mirror_agent_xy(out[0], mask) if mask is not None else out[0])
         probs.append(out[1])
     return np.concatenate(trajs), np.concatenate(probs)
 
@@ -109,7 +119,7 @@ def parity(model: MTPNet, lm: LoadedModel, ds: SampleSet, n: int) -> dict[str, f
     model.eval()
     with torch.no_grad():
         t, _, p = model(torch.from_numpy(np.ascontiguousarray(ds.rasters[:n])), torch.from_numpy(ds.arrays["state"][:n].astype(np.float32)))
-    ot, op = ort_predict(lm, ds, n)
+    ot, op = ort_predict(lm, ds, n, canonicalise=False)  # the graph alone, the same inputs as torch
     return {"max_abs_traj_m": float(np.max(np.abs(t.numpy() - ot))), "max_abs_prob": float(np.max(np.abs(p.numpy() - op))), "samples": n}
 
 
@@ -178,8 +188,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--int8", type=Path, help="also write a static int8 QDQ model here")
     ap.add_argument("--promote-int8", action="store_true", help="make the int8 file the default if it passes the 2 %% rule")
     ap.add_argument("--report", type=Path, default=Path("reports/export.json"))
+    ap.add_argument("--drive-side", choices=("right", "left"), default=None,
+                    help="the traffic side the service feeds the model (default: the checkpoint's own); for a checkpoint "
+                         "trained before drive-side canonicalisation existed, whose config has none")
     args = ap.parse_args(argv)
     model, cfg, extra = load_checkpoint(args.checkpoint)
+    if args.drive_side is not None and cfg.drive_side not in (None, args.drive_side):
+        raise SystemExit(f"error: --drive-side {args.drive_side} but {args.checkpoint} was trained for {cfg.drive_side}")
+    side = args.drive_side or cfg.drive_side
     model.eval()
     test = SampleSet.load(args.data, "test")
     train = SampleSet.load(args.data, "train")
@@ -196,7 +212,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as d:
         plain = Path(d) / "plain.onnx"
         export_onnx(model, plain, spec)
-        meta = build_metadata(model, spec, test.meta, name=name, version=args.version, evaluation=evaluation, train_extra=train_extra)
+        meta = build_metadata(model, spec, test.meta, name=name, version=args.version, evaluation=evaluation, train_extra=train_extra,
+                              drive_side=side)
         lm = write_model(plain, args.out, meta)
         n = min(args.parity_samples, len(test))
         par = parity(model, lm, test, n)
@@ -216,7 +233,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             qmeta = build_metadata(model, spec, test.meta, name=name + "-int8", version=args.version, evaluation=evaluation,
                                    quantization={"method": "static QDQ", "activations": "uint8", "weights": "int8 per-channel",
                                                  "calibration": "512 training rasters, MinMax",
-                                                 "quantized_ops": "Conv, hidden Gemm; output layer float"}, train_extra=train_extra)
+                                                 "quantized_ops": "Conv, hidden Gemm; output layer float"}, train_extra=train_extra,
+                                   drive_side=side)
             qlm = write_model(qplain, args.int8, qmeta)
             q_traj, _ = ort_predict(qlm, test, len(test))
             q_ade = float(metrics.min_ade(q_traj, gt).mean())

@@ -76,6 +76,7 @@ class ModelConfig:
     state_std: tuple[float, float, float] = (1.0, 1.0, 1.0)
     target_scale_m: float = 1.0
     last_channel: int = 1280
+    drive_side: str | None = None  # traffic side it is trained for / fed (service.drive_side); None: as rendered
 
     def __post_init__(self) -> None:
         self.state_mean = tuple(float(v) for v in self.state_mean)  # type: ignore[assignment]
@@ -100,6 +101,8 @@ class ModelConfig:
             raise ValueError(f"state_std must be finite and > 0, got {self.state_std!r}")
         if not (math.isfinite(self.target_scale_m) and self.target_scale_m > 0):
             raise ValueError(f"target_scale_m must be finite and > 0, got {self.target_scale_m!r}")
+        if self.drive_side not in (None, "right", "left"):
+            raise ValueError(f"drive_side must be 'right', 'left' or None, got {self.drive_side!r}")
 
     @property
     def outputs_per_sample(self) -> int:

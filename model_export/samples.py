@@ -30,7 +30,12 @@ evaluation. One folder per raster preset: ``DATA/samples/<preset>/``, holding fo
 * ``<split>_raster.u8`` — a raw ``uint8`` memory-mappable array of shape (N, S, S, 3), RGB,
   the output of :func:`service.raster.rasterize` for each sample.
 * ``meta.json`` — the RasterSpec, horizon, step, split sizes, ``sites`` (per split),
-  ``vehicle_types``, ``manoeuvres`` and the dataset's content hash.
+  ``drive_side`` (site id → "right"/"left"), ``vehicle_types``, ``manoeuvres`` and the
+  dataset's content hash.
+
+Samples are stored as rendered, in the real world. A model trained for one drive side
+(``ModelConfig.drive_side``) sees the samples of other-side sites mirrored
+(:func:`model_inputs`, :mod:`service.drive_side`), in training, evaluation and export alike.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from service.drive_side import mirror_rasters, mirror_states, needs_mirror
 from service.raster import RasterSpec
 
 SPLITS = ("train", "val", "test")
@@ -59,6 +65,7 @@ class SampleSet:
     meta: dict[str, Any]
     arrays: dict[str, npt.NDArray[Any]]
     rasters: npt.NDArray[np.uint8]
+    folder: Path | None = None
 
     def __len__(self) -> int:
         return int(self.arrays["state"].shape[0])
@@ -91,4 +98,47 @@ class SampleSet:
             rasters = np.zeros((0, spec.size_px, spec.size_px, 3), dtype=np.uint8)
         else:
             rasters = np.memmap(raster_path, dtype=np.uint8, mode="r", shape=(n, spec.size_px, spec.size_px, 3))
-        return cls(split=split, spec=spec, meta=meta, arrays=arrays, rasters=rasters)
+        return cls(split=split, spec=spec, meta=meta, arrays=arrays, rasters=rasters, folder=folder)
+
+    def site_drive_sides(self) -> list[str]:
+        """Drive side of each site of this split (index = the ``site`` array's value).
+
+        From ``meta.json``'s ``drive_side``; samples built before that key existed fall back to the
+        dataset's maps (``<folder>/../../maps/<site>.geojson``, the layout ``model_export.dataset`` writes).
+        """
+        names = list(self.meta.get("sites", {}).get(self.split, []))
+        known: dict[str, str] = dict(self.meta.get("drive_side", {}))
+        missing = [n for n in names if n not in known]
+        if missing:
+            maps = self.folder.parent.parent / "maps" if self.folder is not None else None
+            for n in missing:
+                path = maps / f"{n}.geojson" if maps is not None else None
+                if path is None or not path.is_file():
+                    raise ValueError(f"drive side of site {n!r}: not in meta.json and no map at {path}")
+                known[n] = str(json.loads(path.read_text()).get("site", {}).get("drive_side", "right"))
+        return [known[n] for n in names]
+
+    def mirror_mask(self, model_drive_side: str | None) -> npt.NDArray[np.bool_] | None:
+        """Per sample: must it be mirrored for a model trained on ``model_drive_side`` traffic? None if nothing is."""
+        if model_drive_side is None or len(self) == 0:
+            return None
+        per_site = np.array([needs_mirror(side, model_drive_side) for side in self.site_drive_sides()], dtype=bool)
+        mask = per_site[self.arrays["site"].astype(np.int64)]
+        return mask if mask.any() else None
+
+
+def model_inputs(
+    ds: SampleSet, idx: npt.NDArray[np.int64] | slice, mirror: npt.NDArray[np.bool_] | None
+) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32], npt.NDArray[np.bool_] | None]:
+    """(rasters (B,S,S,3) uint8, states (B,3) float32, the batch's mirror mask or None) as the model sees them.
+
+    ``mirror`` is :meth:`SampleSet.mirror_mask`'s result; mirrored samples get their raster columns
+    reversed and their yaw rate negated, and the caller negates y of the targets or the outputs
+    for ``mask`` (:func:`service.drive_side.mirror_agent_xy`).
+    """
+    rasters = np.ascontiguousarray(ds.rasters[idx])
+    states = np.ascontiguousarray(ds.arrays["state"][idx], dtype=np.float32)
+    mask = None if mirror is None else mirror[idx]
+    if mask is not None and mask.any():
+        return mirror_rasters(rasters, mask), mirror_states(states, mask).astype(np.float32), mask
+    return rasters, states, None

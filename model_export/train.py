@@ -48,7 +48,8 @@ from tqdm import tqdm
 from model_export import metrics
 from model_export.loss import mtp_loss
 from model_export.network import ModelConfig, MTPNet, build_model, count_parameters, load_checkpoint, save_checkpoint
-from model_export.samples import SampleSet
+from model_export.samples import SampleSet, model_inputs
+from service.drive_side import mirror_agent_xy, mirror_states
 
 
 @dataclass
@@ -80,6 +81,7 @@ class TrainConfig:
     max_val_samples: int | None = None
     progress: bool = True
     raster_preset: str | None = None  # None: whatever the data folder holds; else must match
+    drive_side: str | None = None  # "right"/"left": train on that traffic side, other-side sites mirrored
 
     def __post_init__(self) -> None:
         if self.modes < 1:
@@ -98,6 +100,8 @@ class TrainConfig:
             raise ValueError(f"budget_min must be > 0 minutes, got {self.budget_min!r}")
         if self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads!r}")
+        if self.drive_side not in (None, "right", "left"):
+            raise ValueError(f"drive_side must be 'right', 'left' or None, got {self.drive_side!r}")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
@@ -111,10 +115,15 @@ class TrainConfig:
 # ------------------------------------------------------------------------------------ data
 
 
-def normalisation_stats(train: SampleSet) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
-    """From the training split: state mean (3,), state std (3,) in SI units, and the target
-    scale in metres (RMS of the agent-frame future coordinates, floored at 1 m)."""
+def normalisation_stats(
+    train: SampleSet, mirror: npt.NDArray[np.bool_] | None = None
+) -> tuple[tuple[float, float, float], tuple[float, float, float], float]:
+    """From the training split as the model sees it (``mirror``: those samples' yaw rates negated):
+    state mean (3,), state std (3,) in SI units, and the target scale in metres (RMS of the
+    agent-frame future coordinates, floored at 1 m; a mirror does not change it)."""
     state = np.asarray(train.arrays["state"], dtype=np.float64)
+    if mirror is not None:
+        state = mirror_states(state, mirror)
     fut = np.asarray(train.arrays["future"], dtype=np.float64)
     if state.shape[0] == 0:
         raise ValueError("training split is empty")
@@ -143,28 +152,41 @@ def batch_indices(n: int, batch: int, rng: np.random.Generator, drop_last: bool 
         yield np.sort(idx)
 
 
-def get_batch(ds: SampleSet, idx: npt.NDArray[np.int64]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(raster uint8 (B,S,S,3), state float32 (B,3), future float32 (B,H,2) agent-frame m)."""
-    raster = torch.from_numpy(np.ascontiguousarray(ds.rasters[idx]))
-    state = torch.from_numpy(np.ascontiguousarray(ds.arrays["state"][idx], dtype=np.float32))
-    future = torch.from_numpy(np.ascontiguousarray(ds.arrays["future"][idx], dtype=np.float32))
-    return raster, state, future
+def get_batch(
+    ds: SampleSet, idx: npt.NDArray[np.int64], mirror: npt.NDArray[np.bool_] | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(raster uint8 (B,S,S,3), state float32 (B,3), future float32 (B,H,2) agent-frame m) as the model sees them.
+
+    ``mirror`` (:meth:`SampleSet.mirror_mask`): those samples come mirrored, their targets too.
+    """
+    raster, state, mask = model_inputs(ds, idx, mirror)
+    future = np.ascontiguousarray(ds.arrays["future"][idx], dtype=np.float32)
+    if mask is not None:
+        future = mirror_agent_xy(future, mask)
+    return torch.from_numpy(raster), torch.from_numpy(state), torch.from_numpy(future)
 
 
 @torch.no_grad()
 def predict(
-    model: MTPNet, ds: SampleSet, batch: int = 256, max_samples: int | None = None
+    model: MTPNet, ds: SampleSet, batch: int = 256, max_samples: int | None = None, drive_side: str | None = "model"
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-    """Run the model over a split → (trajectories (N, M, H, 2) agent m, probabilities (N, M))."""
+    """Run the model over a split → (trajectories (N, M, H, 2) agent m, probabilities (N, M)), in the real world.
+
+    ``drive_side``: the traffic side the model is fed ("model": its ``config.drive_side``); samples
+    from other-side sites go in mirrored and their outputs are mirrored back.
+    """
     was_training = model.training
     model.eval()
+    side = model.config.drive_side if drive_side == "model" else drive_side
+    mirror = ds.mirror_mask(side)
     n = len(ds) if max_samples is None else min(len(ds), max_samples)
     trajs, probs = [], []
     for i in range(0, n, batch):
         idx = np.arange(i, min(i + batch, n))
-        r, s, _ = get_batch(ds, idx)
-        t, _, p = model(r, s)
-        trajs.append(t.numpy())
+        r, s, mask = model_inputs(ds, idx, mirror)
+        t, _, p = model(torch.from_numpy(r), torch.from_numpy(s))
+        tn = t.numpy()
+        trajs.append(mirror_agent_xy(tn, mask) if mask is not None else tn)
         probs.append(p.numpy())
     model.train(was_training)
     m, h = model.config.modes, model.config.horizon_steps
@@ -216,7 +238,7 @@ def _data_hash(ds: SampleSet) -> str | None:
 
 
 def _model_config(cfg: TrainConfig, train: SampleSet) -> ModelConfig:
-    mean, std, scale = normalisation_stats(train)
+    mean, std, scale = normalisation_stats(train, train.mirror_mask(cfg.drive_side))
     if "step_s" not in train.meta:
         raise ValueError(f"{cfg.data}/meta.json lacks 'step_s' (the future grid spacing, seconds)")
     step_s = float(train.meta["step_s"])
@@ -232,6 +254,7 @@ def _model_config(cfg: TrainConfig, train: SampleSet) -> ModelConfig:
         state_mean=mean,
         state_std=std,
         target_scale_m=scale,
+        drive_side=cfg.drive_side,
     )
 
 
@@ -259,7 +282,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
             raise ValueError(f"--resume: {last} does not exist")
         model, mcfg, extra = load_checkpoint(last)
         old = TrainConfig.from_dict(extra["train_config"])
-        for k in ("modes", "width_mult", "hidden", "batch", "seed", "alpha", "angle_threshold_deg"):
+        for k in ("modes", "width_mult", "hidden", "batch", "seed", "alpha", "angle_threshold_deg", "drive_side"):
             if getattr(old, k) != getattr(cfg, k):
                 raise ValueError(f"--resume: {k} = {getattr(cfg, k)!r} differs from the checkpoint's {getattr(old, k)!r}")
         epoch, step, elapsed_s = int(extra["epoch"]), int(extra["step"]), float(extra["elapsed_s"])
@@ -275,6 +298,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     if resume:
         opt.load_state_dict(extra["optimizer"])
 
+    mirror = train_ds.mirror_mask(cfg.drive_side)
     steps_per_epoch = max(1, len(train_ds) // cfg.batch) if len(train_ds) >= cfg.batch else 1
     total_steps = None if cfg.epochs is None else cfg.epochs * steps_per_epoch
     budget_s = None if cfg.budget_min is None else cfg.budget_min * 60.0
@@ -331,7 +355,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
             lr = lr_at(progress(), cfg)
             for g in opt.param_groups:
                 g["lr"] = lr
-            raster, state, future = get_batch(train_ds, idx)
+            raster, state, future = get_batch(train_ds, idx, mirror)
             traj, logits, _ = model(raster, state)
             res = mtp_loss(traj, logits, future, cfg.alpha, cfg.angle_threshold_deg, cfg.stationary_m)
             opt.zero_grad(set_to_none=True)
@@ -440,6 +464,8 @@ def _parse(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
     ap.add_argument("--no-channels-last", action="store_true")
     ap.add_argument("--max-val", type=int, default=None, help="validate on at most this many samples")
     ap.add_argument("--preset", default=None, help="expected raster preset (checked against the data)")
+    ap.add_argument("--drive-side", choices=("right", "left"), default=None,
+                    help="train for this traffic side: samples from other-side sites are mirrored (service.drive_side)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     a = ap.parse_args(argv)
@@ -464,6 +490,7 @@ def _parse(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
         max_val_samples=a.max_val,
         progress=not a.no_progress,
         raster_preset=a.preset,
+        drive_side=a.drive_side,
     )
     return cfg, bool(a.resume)
 

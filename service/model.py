@@ -38,7 +38,12 @@ Metadata
      "training_data": {"dataset_hash": "…", "samples": 120000, "sites": ["…"]},
      "evaluation": {"minADE_5": 1.2, "minFDE_5": 2.9, "miss_rate_2m": 0.21},
      "quantization": null,
+     "drive_side": "right",
      "network": {"...": "ModelConfig.to_dict(), informational"}}
+
+  ``drive_side`` (optional, null when absent): the traffic side the model was trained for; the
+  service mirrors the inputs from sites with the other drive side and mirrors the outputs back
+  (:mod:`service.drive_side`). Null: inputs go in as they are, whatever the site.
 
   :meth:`ModelMetadata.create` builds it with the standard ``inputs``/``outputs``.
 
@@ -63,6 +68,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from service.drive_side import check_mirrorable
 from service.raster import RasterSpec
 
 METADATA_KEY = "mmp_metadata"
@@ -111,6 +117,12 @@ class ModelMetadata(BaseModel):
     evaluation: dict[str, Any] = Field(default_factory=dict, description="Evaluation figures (may be empty).")
     quantization: dict[str, Any] | None = Field(default=None, description="How the weights were quantized, if they were.")
     network: dict[str, Any] = Field(default_factory=dict, description="Network configuration (informational).")
+    drive_side: Literal["right", "left"] | None = Field(
+        default=None,
+        description="Traffic side the model was trained for: inputs from sites with the other drive side are mirrored "
+        "(agent frame y -> -y) before the model and its outputs mirrored back (service.drive_side). "
+        "null: no canonicalisation.",
+    )
 
     @field_validator("created_utc")
     @classmethod
@@ -136,6 +148,8 @@ class ModelMetadata(BaseModel):
         }
         _check_tensors("inputs", self.inputs, want_in, required=INPUT_NAMES)
         _check_tensors("outputs", self.outputs, want_out, required=REQUIRED_OUTPUTS)
+        if self.drive_side is not None:
+            check_mirrorable(self.raster_spec)
         return self
 
     @classmethod
@@ -154,6 +168,7 @@ class ModelMetadata(BaseModel):
         network: dict[str, Any] | None = None,
         with_logits: bool = True,
         created_utc: str | None = None,
+        drive_side: Literal["right", "left"] | None = None,
     ) -> "ModelMetadata":
         """Metadata with the standard ``inputs``/``outputs`` for the contract in the module docstring."""
         s = raster_spec.size_px
@@ -187,6 +202,7 @@ class ModelMetadata(BaseModel):
             evaluation=evaluation or {},
             quantization=quantization,
             network=network or {},
+            drive_side=drive_side,
         )
 
 

@@ -15,7 +15,9 @@ Per agent (site frame throughout; DESIGN.md §3):
    states, ``history_step_s`` apart, ending at the newest state); :class:`HistoryError` becomes a
    422 entry at ``["body", "agents", i, "history", j, field]``.
 3. The raster is drawn with the model's own RasterSpec; the state vector is the newest
-   resampled (speed, accel, yaw_rate).
+   resampled (speed, accel, yaw_rate). When the model declares a ``drive_side`` and the site drives
+   on the other side, both are mirrored (:mod:`service.drive_side`) and so, after the model, are
+   its trajectories: everything from step 4 on is in the real world.
 4. The model's agent-frame trajectories are rotated into the site frame at the newest pose,
    checked by :mod:`service.drivable` (skipping the first half vehicle length), renormalised,
    sorted by probability and written in the request's frame.
@@ -38,6 +40,7 @@ from pydantic import ValidationError
 
 from service.batching import BatchOutput, MicroBatcher, Ticket
 from service.drivable import filter_modes
+from service.drive_side import mirror_agent_xy, mirror_rasters_inplace, needs_mirror
 from service.errors import RequestInvalid, TooLarge, Unavailable, UnknownSite
 from service.geometry import agent_to_site_batch
 from service.history import MAX_SPEED_MPS, HistoryError, ResampledHistory, resample
@@ -104,6 +107,7 @@ class Prepared:
     states: npt.NDArray[np.float32]  # (N, 3)
     warnings: list[list[dict[str, str]]]
     timings: dict[str, float] = field(default_factory=dict)
+    mirrored: bool = False  # rasters/states mirrored for the model's drive side (service.drive_side)
 
 
 @dataclass
@@ -328,6 +332,10 @@ class Predictor:
             rasters = np.empty((n, spec.size_px, spec.size_px, 3), dtype=np.uint8)
             rasterize_batch(site, histories, sizes, spec, out=rasters)
             states = np.clip(np.stack([h.state_vector for h in histories]), _STATE_LOW, _STATE_HIGH).astype(np.float32)
+            mirrored = needs_mirror(site.drive_side, self.model.metadata.drive_side)
+            if mirrored:
+                mirror_rasters_inplace(rasters)
+                states[:, 2] = -states[:, 2]
             t2 = time.perf_counter()
         except BaseException:
             self.batcher.release(ticket)
@@ -338,7 +346,7 @@ class Predictor:
         prepared = Prepared(
             request=req, site=site, agent_ids=[a.agent_id for a in req.agents], histories=histories, sizes_m=sizes,
             poses=poses, t_newest=np.array([h.t[-1] for h in histories]), rasters=rasters, states=states,
-            warnings=warnings,
+            warnings=warnings, mirrored=mirrored,
         )
         return prepared, ticket
 
@@ -470,6 +478,8 @@ class Predictor:
         traj = out.trajectories.astype(np.float64)
         if not (np.isfinite(traj).all() and np.isfinite(out.probabilities).all()):
             raise RuntimeError("the model produced non-finite outputs")
+        if prepared.mirrored:
+            traj = mirror_agent_xy(traj)
         site_paths = agent_to_site_batch(traj, prepared.poses)
         skip = START_SKIP_FRACTION * np.array([s[0] for s in prepared.sizes_m])
         res = filter_modes(prepared.site, prepared.poses[:, :2], site_paths, out.probabilities, skip)
@@ -539,7 +549,8 @@ class Predictor:
     def _finish_render(self, prepared: Prepared, out: BatchOutput) -> bytes:
         dec, all_failed = self._decode(prepared, out)
         self._add_filter_warnings(prepared, all_failed)
-        img = draw_modes(prepared.rasters[0], self.spec, dec.agent_paths[0], dec.probability[0].tolist(),
+        raster = prepared.rasters[0][:, ::-1] if prepared.mirrored else prepared.rasters[0]  # the real world, unmirrored
+        img = draw_modes(np.ascontiguousarray(raster), self.spec, dec.agent_paths[0], dec.probability[0].tolist(),
                          dec.drivable[0].tolist())
         return encode_png(img)
 

@@ -35,13 +35,22 @@ def test_metadata_create_roundtrip() -> None:
     doc = json.loads(md.model_dump_json())
     assert set(doc) == {"format_version", "name", "version", "created_utc", "raster_spec", "horizon_s", "step_s",
                         "horizon_steps", "modes", "inputs", "outputs", "training_data", "evaluation", "quantization",
-                        "network"}
-    assert doc["format_version"] == 1 and doc["horizon_s"] == 6.0
+                        "network", "drive_side"}
+    assert doc["format_version"] == 1 and doc["horizon_s"] == 6.0 and doc["drive_side"] is None
     assert [t["name"] for t in doc["inputs"]] == ["raster", "state"]
     assert doc["inputs"][0]["shape"] == ["batch", 32, 32, 3]
     assert doc["outputs"][0]["shape"] == ["batch", 5, 12, 2]
     assert ModelMetadata.model_validate(doc) == md
     assert RasterSpecEq(doc["raster_spec"])
+
+
+def test_metadata_drive_side_optional() -> None:
+    doc = json.loads(fixture_metadata().model_dump_json())
+    del doc["drive_side"]  # files written before the field existed
+    assert ModelMetadata.model_validate(doc).drive_side is None
+    doc["drive_side"] = "right"
+    assert ModelMetadata.model_validate(doc).drive_side == "right"
+    assert fixture_metadata(drive_side="left").drive_side == "left"
 
 
 def RasterSpecEq(d: dict) -> bool:  # noqa: N802 - reads like an assertion
@@ -55,6 +64,8 @@ def RasterSpecEq(d: dict) -> bool:  # noqa: N802 - reads like an assertion
         (lambda d: d.update(format_version=2), "format_version"),
         (lambda d: d.update(created_utc="yesterday"), "created_utc"),
         (lambda d: d.update(surprise=1), "surprise"),
+        (lambda d: d.update(drive_side="middle"), "drive_side"),
+        (lambda d: d.update(drive_side="right") or d["raster_spec"].update(agent_px=[10.0, 8.0]), "size_px / 2"),
         (lambda d: d["inputs"][0].update(shape=["batch", 16, 16, 3]), "axis 1"),
         (lambda d: d["inputs"][0].update(shape=[1, 32, 32, 3]), "batch axis"),
         (lambda d: d["inputs"][1].update(dtype="uint8"), "dtype"),
