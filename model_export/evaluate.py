@@ -27,7 +27,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -42,6 +42,9 @@ from service.geometry import agent_to_site_batch
 from service.maps import SiteMap, load_maps_dir
 from service.render import draw_modes, encode_png
 
+if TYPE_CHECKING:
+    from service.model import LoadedModel
+
 MISS_THRESHOLD_M = 2.0
 TARGETS = {"ekf_ratio_max": 0.40, "miss_rate_m5_max": 0.30}
 
@@ -53,6 +56,24 @@ class Prediction:
     method: str
     traj: npt.NDArray[np.float64]
     probs: npt.NDArray[np.float64]
+
+
+def onnx_predict(
+    lm: "LoadedModel", ds: SampleSet, n: int | None = None, batch: int = 128, drive_side: str | None = "model"
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """A loaded ONNX model over the first ``n`` (default all) samples of ``ds`` → (trajectories, probabilities).
+
+    ``drive_side`` as in :func:`predict_model` ("model" = the metadata's; None = every sample as rendered).
+    """
+    n = len(ds) if n is None else min(n, len(ds))
+    mirror = ds.mirror_mask(lm.metadata.drive_side if drive_side == "model" else drive_side)
+    trajs, probs = [], []
+    for i in range(0, n, batch):
+        raster, state, mask = model_inputs(ds, np.arange(i, min(n, i + batch)), mirror)
+        t, p = lm.session.run(["trajectories", "probabilities"], {"raster": raster, "state": state})
+        trajs.append(mirror_agent_xy(t, mask) if mask is not None else t)
+        probs.append(p)
+    return np.concatenate(trajs), np.concatenate(probs)
 
 
 def predict_model(
@@ -69,15 +90,8 @@ def predict_model(
         lm = load_model(path, intra_op_threads=2)
         if lm.metadata.raster_spec != ds.spec:
             raise ValueError(f"{path}: raster spec {lm.metadata.raster_spec.name} differs from the data's {ds.spec.name}")
-        mirror = ds.mirror_mask(lm.metadata.drive_side if drive_side == "model" else drive_side)
-        trajs, probs = [], []
-        for i in range(0, len(ds), batch):
-            idx = np.arange(i, min(len(ds), i + batch))
-            raster, state, mask = model_inputs(ds, idx, mirror)
-            t, p = lm.session.run(["trajectories", "probabilities"], {"raster": raster, "state": state})
-            trajs.append(mirror_agent_xy(t, mask) if mask is not None else t)
-            probs.append(p)
-        return np.concatenate(trajs).astype(np.float64), np.concatenate(probs).astype(np.float64)
+        t, p = onnx_predict(lm, ds, batch=batch, drive_side=drive_side)
+        return t.astype(np.float64), p.astype(np.float64)
     import torch
 
     from model_export.network import load_checkpoint
@@ -135,32 +149,23 @@ def table_row(pred: Prediction, gt: npt.NDArray[np.float64], ok: npt.NDArray[np.
     }
 
 
-def per_manoeuvre(pred: Prediction, gt: npt.NDArray[np.float64], man: npt.NDArray[np.int8]) -> dict[str, dict[str, float]]:
-    out: dict[str, dict[str, float]] = {}
+def _grouped(pred: Prediction, gt: npt.NDArray[np.float64], groups: dict[str, npt.NDArray[np.bool_]]) -> dict[str, dict[str, float]]:
+    """minADE / minFDE / miss rate / samples per non-empty group of samples."""
     ade = metrics.min_ade(pred.traj, gt)
     fde = metrics.min_fde(pred.traj, gt)
     miss = metrics.miss_rate(pred.traj, gt, MISS_THRESHOLD_M)
+    return {g: {"minADE": float(ade[sel].mean()), "minFDE": float(fde[sel].mean()), "miss_rate": float(miss[sel].mean()),
+                "samples": int(sel.sum())} for g, sel in groups.items() if sel.any()}
+
+
+def per_manoeuvre(pred: Prediction, gt: npt.NDArray[np.float64], man: npt.NDArray[np.int8]) -> dict[str, dict[str, float]]:
     groups = {"straight": ["straight"], "turns": ["left", "right", "u_turn"], "stops": ["stop"]}
-    for g, names in groups.items():
-        sel = np.isin(man, [MANOEUVRES.index(x) for x in names])
-        if sel.any():
-            out[g] = {"minADE": float(ade[sel].mean()), "minFDE": float(fde[sel].mean()), "miss_rate": float(miss[sel].mean()),
-                      "samples": int(sel.sum())}
-    return out
+    return _grouped(pred, gt, {g: np.isin(man, [MANOEUVRES.index(x) for x in names]) for g, names in groups.items()})
 
 
 def per_drive_side(pred: Prediction, gt: npt.NDArray[np.float64], sides: npt.NDArray[np.str_]) -> dict[str, dict[str, float]]:
     """minADE / minFDE / miss rate on the samples of right-hand and of left-hand sites."""
-    ade = metrics.min_ade(pred.traj, gt)
-    fde = metrics.min_fde(pred.traj, gt)
-    miss = metrics.miss_rate(pred.traj, gt, MISS_THRESHOLD_M)
-    out: dict[str, dict[str, float]] = {}
-    for side in ("right", "left"):
-        sel = sides == side
-        if sel.any():
-            out[side] = {"minADE": float(ade[sel].mean()), "minFDE": float(fde[sel].mean()), "miss_rate": float(miss[sel].mean()),
-                         "samples": int(sel.sum())}
-    return out
+    return _grouped(pred, gt, {side: sides == side for side in ("right", "left")})
 
 
 def figures(preds: list[Prediction], ds: SampleSet, oks: dict[str, npt.NDArray[np.bool_]], out_dir: Path,
@@ -224,8 +229,7 @@ def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path,
         traj, probs = predict_model(path, ds, drive_side=drive_side)
         preds.append(Prediction(name, traj, probs))
     rows, breakdown, oks, by_side = [], {}, {}, {}
-    site_sides = ds.site_drive_sides()
-    sample_sides = np.array([site_sides[i] for i in ds.arrays["site"].astype(np.int64)], dtype=str)
+    sample_sides = ds.sample_drive_sides()
     for p in preds:
         ok, filt, failed = offroad(p, ds, sites, site_names)
         oks[p.method] = ok
@@ -251,10 +255,20 @@ def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path,
     result = {"split": "test", "test_sites": site_names, "dataset_hash": ds.meta.get("dataset_hash", ""),
               "raster_preset": ds.spec.name, "miss_threshold_m": MISS_THRESHOLD_M, "rows": rows,
               "per_manoeuvre": breakdown, "checks": checks, "models": {k: str(v) for k, v in models.items()},
-              "drive_side": drive_side, "test_site_drive_sides": dict(zip(site_names, site_sides)), "per_drive_side": by_side}
+              "drive_side": drive_side, "test_site_drive_sides": dict(zip(site_names, ds.site_drive_sides())), "per_drive_side": by_side}
     (report_dir / "evaluation.json").write_text(json.dumps(result, indent=2))
     (report_dir / "evaluation.md").write_text(_markdown(result, fig_files))
     return result
+
+
+def _group_rows(by_method: dict[str, dict[str, dict[str, float]]], groups: tuple[str, ...]) -> list[str]:
+    """Markdown table rows: per method, ``minADE / minFDE / miss (samples)`` per group."""
+    rows = []
+    for m, d in by_method.items():
+        cells = [f"{d[g]['minADE']:.2f} / {d[g]['minFDE']:.2f} / {d[g]['miss_rate']:.2f} ({d[g]['samples']})" if g in d else "–"
+                 for g in groups]
+        rows.append(f"| {m} | " + " | ".join(cells) + " |")
+    return rows
 
 
 def _markdown(res: dict[str, Any], figs: list[str]) -> str:
@@ -273,19 +287,13 @@ def _markdown(res: dict[str, Any], figs: list[str]) -> str:
     for k, v in res["checks"].items():
         lines.append(f"- {k}: {v:.3f}" if isinstance(v, float) else f"- {k}: {v}")
     lines += ["", "## Per manoeuvre (minADE / minFDE / miss rate, samples)", "", "| method | straight | turns | stops |", "|---|---|---|---|"]
-    for m, d in res["per_manoeuvre"].items():
-        cells = [f"{d[g]['minADE']:.2f} / {d[g]['minFDE']:.2f} / {d[g]['miss_rate']:.2f} ({d[g]['samples']})" if g in d else "–"
-                 for g in ("straight", "turns", "stops")]
-        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    lines += _group_rows(res["per_manoeuvre"], ("straight", "turns", "stops"))
     sides = res.get("test_site_drive_sides", {})
     lines += ["", "## Per drive side (minADE / minFDE / miss rate, samples)", "",
               "Left-hand test sites: " + (", ".join(k for k, v in sides.items() if v == "left") or "none") + ". Models are fed "
               + ("their own drive side (other-side sites mirrored, as the service does)" if res.get("drive_side") == "model" else
                  f"drive side `{res.get('drive_side')}`") + ".", "", "| method | right-hand sites | left-hand sites |", "|---|---|---|"]
-    for m, d in res.get("per_drive_side", {}).items():
-        cells = [f"{d[g]['minADE']:.2f} / {d[g]['minFDE']:.2f} / {d[g]['miss_rate']:.2f} ({d[g]['samples']})" if g in d else "–"
-                 for g in ("right", "left")]
-        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    lines += _group_rows(res.get("per_drive_side", {}), ("right", "left"))
     lines += ["", "## Figures", "", "Raster the model saw; ground truth green; modes blue, darker = likelier (probability at the end); "
               "dashed orange with a cross = mode the drivable filter zeroes.", ""]
     lines += [f"![{f}](figures/{f})" for f in figs]

@@ -33,9 +33,9 @@ import numpy.typing as npt
 import torch
 
 from model_export import metrics
+from model_export.evaluate import onnx_predict
 from model_export.network import INPUT_NAMES, OUTPUT_NAMES, MTPNet, load_checkpoint
-from model_export.samples import SampleSet, model_inputs
-from service.drive_side import mirror_agent_xy
+from model_export.samples import SampleSet
 from service.model import LoadedModel, ModelMetadata, attach_metadata, load_model
 from service.raster import RasterSpec
 
@@ -98,28 +98,12 @@ def write_model(onnx_plain: Path, out: Path, metadata: ModelMetadata) -> LoadedM
     return load_model(out, intra_op_threads=2)
 
 
-def ort_predict(
-    lm: LoadedModel, ds: SampleSet, n: int, batch: int = 64, canonicalise: bool = True
-) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-    """Run the loaded ONNX model on the first ``n`` samples of ``ds``: with ``canonicalise`` as the service
-    does (samples of sites on the other side than the metadata's ``drive_side`` mirrored in and out), else raw."""
-    mirror = ds.mirror_mask(lm.metadata.drive_side) if canonicalise else None
-    trajs, probs = [], []
-    for i in range(0, n, batch):
-        idx = np.arange(i, min(n, i + batch))
-        raster, state, mask = model_inputs(ds, idx, mirror)
-        out = lm.session.run(["trajectories", "probabilities"], {"raster": raster, "state": state})
-        trajs.append(mirror_agent_xy(out[0], mask) if mask is not None else out[0])
-        probs.append(out[1])
-    return np.concatenate(trajs), np.concatenate(probs)
-
-
 def parity(model: MTPNet, lm: LoadedModel, ds: SampleSet, n: int) -> dict[str, float]:
     """Max abs differences between torch and onnxruntime on ``n`` samples."""
     model.eval()
     with torch.no_grad():
         t, _, p = model(torch.from_numpy(np.ascontiguousarray(ds.rasters[:n])), torch.from_numpy(ds.arrays["state"][:n].astype(np.float32)))
-    ot, op = ort_predict(lm, ds, n, canonicalise=False)  # the graph alone, the same inputs as torch
+    ot, op = onnx_predict(lm, ds, n, drive_side=None)  # the graph alone, the same inputs as torch
     return {"max_abs_traj_m": float(np.max(np.abs(t.numpy() - ot))), "max_abs_prob": float(np.max(np.abs(p.numpy() - op))), "samples": n}
 
 
@@ -221,7 +205,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if par["max_abs_traj_m"] > PARITY_TOL_M:
             raise SystemExit(f"error: onnxruntime and torch differ by {par['max_abs_traj_m']:.2e} m > {PARITY_TOL_M} m")
         gt = test.arrays["future"].astype(np.float64)
-        fp_traj, fp_prob = ort_predict(lm, test, len(test))
+        fp_traj, fp_prob = onnx_predict(lm, test)
         fp_ade = float(metrics.min_ade(fp_traj, gt).mean())
         report.update({"fp32": {"path": str(args.out), "bytes": args.out.stat().st_size, "sha256": lm.sha256, "parity": par,
                                 "min_ade_test": fp_ade, "latency_ms_b1": time_model(lm, spec, 1) * 1e3,
@@ -236,7 +220,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                                  "quantized_ops": "Conv, hidden Gemm; output layer float"}, train_extra=train_extra,
                                    drive_side=side)
             qlm = write_model(qplain, args.int8, qmeta)
-            q_traj, _ = ort_predict(qlm, test, len(test))
+            q_traj, _ = onnx_predict(qlm, test)
             q_ade = float(metrics.min_ade(q_traj, gt).mean())
             q16 = 16 / time_model(qlm, spec, 16)
             change = (q_ade - fp_ade) / fp_ade

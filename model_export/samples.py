@@ -41,7 +41,7 @@ Samples are stored as rendered, in the real world. A model trained for one drive
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +66,7 @@ class SampleSet:
     arrays: dict[str, npt.NDArray[Any]]
     rasters: npt.NDArray[np.uint8]
     folder: Path | None = None
+    _site_sides: list[str] | None = field(default=None, repr=False, compare=False)
 
     def __len__(self) -> int:
         return int(self.arrays["state"].shape[0])
@@ -106,6 +107,8 @@ class SampleSet:
         From ``meta.json``'s ``drive_side``; samples built before that key existed fall back to the
         dataset's maps (``<folder>/../../maps/<site>.geojson``, the layout ``model_export.dataset`` writes).
         """
+        if self._site_sides is not None:
+            return self._site_sides
         names = list(self.meta.get("sites", {}).get(self.split, []))
         known: dict[str, str] = dict(self.meta.get("drive_side", {}))
         missing = [n for n in names if n not in known]
@@ -116,14 +119,21 @@ class SampleSet:
                 if path is None or not path.is_file():
                     raise ValueError(f"drive side of site {n!r}: not in meta.json and no map at {path}")
                 known[n] = str(json.loads(path.read_text()).get("site", {}).get("drive_side", "right"))
-        return [known[n] for n in names]
+        self._site_sides = [known[n] for n in names]  # read once: the fallback parses whole map files
+        return self._site_sides
+
+    def sample_drive_sides(self) -> npt.NDArray[np.str_]:
+        """Drive side of each sample's site, (N,) strings."""
+        return np.array(self.site_drive_sides(), dtype=str)[self.arrays["site"].astype(np.int64)]
 
     def mirror_mask(self, model_drive_side: str | None) -> npt.NDArray[np.bool_] | None:
         """Per sample: must it be mirrored for a model trained on ``model_drive_side`` traffic? None if nothing is."""
         if model_drive_side is None or len(self) == 0:
             return None
-        per_site = np.array([needs_mirror(side, model_drive_side) for side in self.site_drive_sides()], dtype=bool)
-        mask = per_site[self.arrays["site"].astype(np.int64)]
+        sides = self.sample_drive_sides()
+        mask = np.zeros(len(self), dtype=bool)
+        for side in np.unique(sides):
+            mask[sides == side] = needs_mirror(str(side), model_drive_side)
         return mask if mask.any() else None
 
 

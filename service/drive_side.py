@@ -53,22 +53,19 @@ def needs_mirror(site_side: str, model_side: str | None) -> bool:
     return site_side != model_side
 
 
+def mirror_rasters_inplace(rasters: npt.NDArray[np.uint8], where: npt.NDArray[np.bool_] | None = None) -> None:
+    """Reverse the columns of (N, S, S, 3) ``rasters`` (all, or those with ``where``) in place.
+
+    ``cv2.flip`` (SIMD) per image: ~10x faster than numpy's strided reversed copy (the request path uses it)."""
+    for i in range(rasters.shape[0]) if where is None else np.flatnonzero(where):
+        rasters[i] = cv2.flip(rasters[i], 1)
+
+
 def mirror_rasters(rasters: npt.NDArray[np.uint8], where: npt.NDArray[np.bool_] | None = None) -> npt.NDArray[np.uint8]:
     """(N, S, S, 3) rasters with the columns of every sample (or of those with ``where``) reversed; a new array."""
     out = np.array(rasters, dtype=np.uint8, copy=True)
-    if where is None:
-        out[:] = out[:, :, ::-1]
-    elif where.any():
-        out[where] = out[where][:, :, ::-1]
+    mirror_rasters_inplace(out, where)
     return out
-
-
-def mirror_rasters_inplace(rasters: npt.NDArray[np.uint8]) -> None:
-    """Reverse the columns of (N, S, S, 3) ``rasters`` in place (the service's batch buffer).
-
-    ``cv2.flip`` (SIMD) per image: ~10x faster than numpy's strided reversed copy on the request path."""
-    for i in range(rasters.shape[0]):
-        rasters[i] = cv2.flip(rasters[i], 1)
 
 
 def mirror_states(states: npt.NDArray[F], where: npt.NDArray[np.bool_] | None = None) -> npt.NDArray[F]:

@@ -40,7 +40,7 @@ from pydantic import ValidationError
 
 from service.batching import BatchOutput, MicroBatcher, Ticket
 from service.drivable import filter_modes
-from service.drive_side import mirror_agent_xy, mirror_rasters_inplace, needs_mirror
+from service.drive_side import mirror_agent_xy, mirror_rasters_inplace, mirror_states, needs_mirror
 from service.errors import RequestInvalid, TooLarge, Unavailable, UnknownSite
 from service.geometry import agent_to_site_batch
 from service.history import MAX_SPEED_MPS, HistoryError, ResampledHistory, resample
@@ -335,7 +335,7 @@ class Predictor:
             mirrored = needs_mirror(site.drive_side, self.model.metadata.drive_side)
             if mirrored:
                 mirror_rasters_inplace(rasters)
-                states[:, 2] = -states[:, 2]
+                states = mirror_states(states)
             t2 = time.perf_counter()
         except BaseException:
             self.batcher.release(ticket)
