@@ -9,26 +9,37 @@ accepting, in-flight requests get ``MMP_GRACEFUL_TIMEOUT_S`` to finish, and the 
 A second signal skips the drain delay.
 
 SIGHUP reloads the maps folder without a restart (as ``POST /admin/reload-maps`` does): all files
-or none, a bad file is logged and the maps already loaded keep serving.
+or none, a bad file or a dropped site is logged and the maps already loaded keep serving. It is
+handled from the first statement of this module on: one that arrives while the model and maps
+are still loading is logged and applied once the server is up.
 """
 
 from __future__ import annotations
 
-import argparse
-import asyncio
-import logging
 import signal
 import sys
 import time
-from collections.abc import Awaitable, Callable, Sequence
-from types import FrameType
 
-import uvicorn
-from pydantic import ValidationError
+# Before anything slow is imported: SIGHUP's default action would end the process during start-up.
+_EARLY_SIGHUP: list[float] = []  # when SIGHUPs arrived before the server's own handler was installed
+if __name__ == "__main__" and hasattr(signal, "SIGHUP"):
+    signal.signal(signal.SIGHUP, lambda sig, frame: _EARLY_SIGHUP.append(time.time()))
 
-from service.maps import MapError
-from service.model import ModelError
-from service.settings import Settings
+import argparse  # noqa: E402
+import asyncio  # noqa: E402
+import logging  # noqa: E402
+import resource  # noqa: E402
+from collections.abc import Awaitable, Callable, Sequence  # noqa: E402
+from types import FrameType  # noqa: E402
+from typing import Any  # noqa: E402
+
+import uvicorn  # noqa: E402
+from pydantic import ValidationError  # noqa: E402
+
+from service.maps import MapError  # noqa: E402
+from service.model import ModelError  # noqa: E402
+from service.settings import Settings  # noqa: E402
+from service.transport import ACCEPT_BATCH, FD_RESERVE, RefusalLog, TransportLimits, protocol_class  # noqa: E402
 
 log = logging.getLogger("service")
 
@@ -46,6 +57,10 @@ class DrainingServer(uvicorn.Server):
         self._on_reload = on_reload
         self._reload_requested = False
         self._tasks: set[asyncio.Task[object]] = set()
+
+    async def startup(self, sockets: Any = None) -> None:
+        asyncio.get_running_loop().set_exception_handler(_loop_exception_handler())
+        await super().startup(sockets)
 
     def request_reload(self, sig: int, frame: FrameType | None) -> None:
         """SIGHUP handler: only a flag (``on_tick`` starts the reload on the event loop)."""
@@ -83,6 +98,49 @@ class DrainingServer(uvicorn.Server):
         return await super().on_tick(counter)
 
 
+def _loop_exception_handler() -> Callable[[asyncio.AbstractEventLoop, dict[str, Any]], None]:
+    """The event loop's error reports as JSON lines, at most one per message every 10 s (with a count).
+
+    Should the process still run out of file descriptors, asyncio reports every failed ``accept()`` with a traceback;
+    unthrottled that wrote tens of MB of log in seconds.
+    """
+    last: dict[str, float] = {}
+    since: dict[str, int] = {}
+
+    def handler(loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+        message = str(context.get("message", "event loop error"))
+        since[message] = since.get(message, 0) + 1
+        now = time.monotonic()
+        if now - last.get(message, -1e9) < 10.0:
+            return
+        last[message] = now
+        exc = context.get("exception")
+        log.error(message, extra={"error": repr(exc) if exc is not None else None, "count_since_last_line": since[message]})
+        since[message] = 0
+
+    return handler
+
+
+def _connection_cap(wanted: int) -> int:
+    """``MMP_MAX_CONNECTIONS``, lowered to what the descriptor limit allows (raising the soft limit to the hard one)."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard != resource.RLIM_INFINITY and soft != hard:
+        try:
+            resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+            soft = hard
+        except (ValueError, OSError):
+            pass
+    if soft == resource.RLIM_INFINITY:
+        return wanted
+    allowed = max(1, int(soft) - FD_RESERVE)
+    if allowed < wanted:
+        log.warning("MMP_MAX_CONNECTIONS lowered to fit the file-descriptor limit",
+                    extra={"max_connections": wanted, "effective_max_connections": allowed, "nofile_limit": int(soft),
+                           "fd_reserve": FD_RESERVE})
+        return allowed
+    return wanted
+
+
 def _settings_help() -> str:
     lines = ["environment (prefix MMP_):"]
     for name, f in Settings.model_fields.items():
@@ -109,6 +167,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from service.logs import configure_logging
     from service.predictor import load_resources
 
+    configure_logging(settings.log_level)  # start-up warnings (a repaired map) are JSON lines too
     path = settings.model_path.resolve()
     if not path.is_file():
         print(f"error: model file not found: {path} (set MMP_MODEL_PATH)", file=sys.stderr)
@@ -118,8 +177,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ModelError, MapError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    configure_logging(settings.log_level)
     app = create_app(settings, resources)
+    state = app.state.mmp
+    limits = TransportLimits(
+        max_header_bytes=settings.max_header_bytes, header_timeout_s=settings.header_timeout_s,
+        body_timeout_s=settings.body_timeout_s, max_connections=_connection_cap(settings.max_connections),
+        retry_after_s=settings.retry_after_s,
+    )
     config = uvicorn.Config(
         app,
         host=settings.host,
@@ -131,12 +195,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         timeout_graceful_shutdown=settings.graceful_timeout_s,
         timeout_keep_alive=settings.keep_alive_s,
         server_header=False,
+        http=protocol_class(limits, RefusalLog(lambda reason: state.metrics.transport_refused.inc(reason=reason))),
+        ws="none",
+        backlog=ACCEPT_BATCH,
     )
-    state = app.state.mmp
     server = DrainingServer(config, on_drain=state.begin_drain, drain_delay_s=settings.drain_delay_s,
                             on_reload=lambda: state.reload_maps("SIGHUP"))
     if hasattr(signal, "SIGHUP"):
         signal.signal(signal.SIGHUP, server.request_reload)
+        if _EARLY_SIGHUP:
+            log.info("SIGHUP received during start-up; the maps are reloaded once the server is up",
+                     extra={"signals": len(_EARLY_SIGHUP)})
+            server.request_reload(signal.SIGHUP, None)
     server.run()
     return 0 if server.started else 1
 

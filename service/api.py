@@ -23,10 +23,13 @@ import hashlib
 import hmac
 import json
 import logging
+import os
 import re
+import threading
 import time
 import uuid
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Annotated, Any
@@ -62,6 +65,8 @@ access_log = logging.getLogger("service.access")
 REQUEST_ID_RE = re.compile(r"^[A-Za-z0-9._:/+=@-]{1,128}$")
 UNMATCHED = "<unmatched>"
 _BODY_METHODS = {"POST", "PUT", "PATCH"}
+_PROTECTED_PREFIXES = ("/predict", "/v1/render", "/admin/")  # need the token when MMP_API_TOKEN is set
+UNAUTHORIZED_DETAIL = "missing or wrong bearer token (send 'Authorization: Bearer <MMP_API_TOKEN>')"
 
 
 @dataclass
@@ -75,6 +80,7 @@ class AppState:
     warm_task: asyncio.Task[None] | None = field(default=None, repr=False)
     reload_lock: asyncio.Lock = field(default_factory=asyncio.Lock, repr=False)
     last_reload: dict[str, Any] | None = None
+    reload_executor: ThreadPoolExecutor | None = field(default=None, repr=False)
 
     def begin_drain(self) -> None:
         """Readiness turns 503 'draining'; requests are still served until the server stops accepting."""
@@ -95,7 +101,14 @@ class AppState:
         async with self.reload_lock:
             t0 = time.perf_counter()
             try:
-                sites = await asyncio.to_thread(load_maps_dir, self.settings.maps_dir)
+                loop = asyncio.get_running_loop()
+                sites = await loop.run_in_executor(self._reload_executor(), load_maps_dir, self.settings.maps_dir)
+                removed = sorted(set(predictor.sites) - set(sites))
+                if removed and not self.settings.reload_allow_removal:
+                    raise MapError(
+                        f"{self.settings.maps_dir}: the reload would drop loaded site(s) {removed} (no file in the "
+                        "folder has their site.id any more); restore their files, or set MMP_RELOAD_ALLOW_REMOVAL=true "
+                        "to allow removing sites")
             except (MapError, OSError) as exc:
                 self.metrics.map_reloads.inc(result="failed")
                 self.last_reload = {"status": "failed", "trigger": trigger, "error": str(exc),
@@ -113,6 +126,13 @@ class AppState:
                                              "took_s": round(took, 3)})
             return self.last_reload
 
+    def _reload_executor(self) -> ThreadPoolExecutor:
+        """One thread for map reloads, at a lower CPU priority than serving (Linux: nice +10 for that thread only)."""
+        if self.reload_executor is None:
+            self.reload_executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mmp-reload",
+                                                      initializer=_lower_thread_priority)
+        return self.reload_executor
+
     def readiness(self) -> tuple[bool, str]:
         if self.draining:
             return False, "draining"
@@ -120,6 +140,14 @@ class AppState:
             return False, "starting"
         ok, reason = self.predictor.readiness()
         return ok, reason or "ready"
+
+
+def _lower_thread_priority(niceness: int = 10) -> None:
+    """Raise the calling thread's nice value (Linux schedules threads separately; elsewhere a no-op)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
+    except (AttributeError, OSError):
+        pass
 
 
 def _error(status: int, detail: str, request: Request | None = None, **extra: Any) -> JSONResponse:
@@ -141,6 +169,9 @@ class EdgeMiddleware:
         self.fastapi_app = fastapi_app
         self.state = state
         self._route_cache: dict[str, str] = {}
+        self._body_bytes = 0  # request body bytes reserved by requests in progress (MMP_MAX_INFLIGHT_BODY_BYTES)
+        self._refusal_headers: dict[int, tuple[tuple[bytes, bytes], ...]] = {
+            401: ((b"www-authenticate", b"Bearer"),), 503: ((b"retry-after", str(state.settings.retry_after_s).encode()),)}
 
     def _route(self, scope: Scope) -> str:
         """The route template for the metrics label (cached per path for templates without parameters)."""
@@ -181,20 +212,44 @@ class EdgeMiddleware:
             await send(message)
 
         st.metrics.inflight.inc()
+        reserved = 0
         try:
             app_receive = receive
             if method in _BODY_METHODS:
-                body_or_error = await self._read_body(headers, receive)
-                if isinstance(body_or_error, str):
-                    await self._send_json(send_wrapped, 413, {"detail": body_or_error, "request_id": rid}, close=True)
+                refusal = self._refuse_before_body(scope["path"], headers)
+                if refusal is not None:
+                    code, detail = refusal
+                    await self._send_json(send_wrapped, code, {"detail": detail, "request_id": rid}, close=True,
+                                          headers=self._refusal_headers.get(code, ()))
                     return
-                app_receive = _replay(body_or_error, receive)
+                body_or_error = await self._read_body(headers, receive)
+                reserved = body_or_error[1]
+                got = body_or_error[0]
+                if got is None:  # the client went away (or the transport cut it off) before its body was complete
+                    return
+                if isinstance(got, tuple):
+                    code, detail = got
+                    extra: dict[str, Any] = {"reason": "body_budget"} if code == 503 else {}
+                    await self._send_json(send_wrapped, code, {"detail": detail, "request_id": rid, **extra}, close=True,
+                                          headers=self._refusal_headers.get(code, ()))
+                    return
+                app_receive = _replay(got, receive)
             await self.app(scope, app_receive, send_wrapped)
+        except asyncio.CancelledError:
+            # uvicorn cancels requests still running when the graceful-shutdown timeout ends; answer them in JSON
+            # (its own answer would be a plain-text 500).
+            if not started[0]:
+                st.metrics.shed.inc(reason="stopping")
+                await self._send_json(send_wrapped, 503, {
+                    "detail": "the service is shutting down and this request could not finish in time; retry on "
+                              "another instance", "reason": "stopping", "request_id": rid}, close=True,
+                    headers=self._refusal_headers[503])
         except Exception:
             log.exception("unhandled error", extra={"request_id": rid, "route": route})
             if not started[0]:
                 await self._send_json(send_wrapped, 500, {"detail": "internal error", "request_id": rid})
         finally:
+            self._body_bytes -= reserved
             st.metrics.inflight.dec()
             dt = time.perf_counter() - t0
             st.metrics.requests.inc(route=route, method=method, status=str(status[0]))
@@ -207,39 +262,76 @@ class EdgeMiddleware:
                     **{k: v for k, v in ctx.items() if k != "request_id"},
                 })
 
-    async def _read_body(self, headers: dict[bytes, bytes], receive: Receive) -> bytes | str:
-        """The whole body, or a 413 message. Refuses from Content-Length before reading, else while counting."""
-        limit = self.state.settings.max_body_bytes
+    def _refuse_before_body(self, path: str, headers: dict[bytes, bytes]) -> tuple[int, str] | None:
+        """401 (token, on the protected routes) and 415 (a Content-Encoding) are decided from the headers alone,
+        before a byte of the body is read (so a client without the token cannot make the service hold its body)."""
+        settings = self.state.settings
+        if settings.api_token is not None and path.startswith(_PROTECTED_PREFIXES):
+            if not token_ok(settings, headers.get(b"authorization", b"").decode("latin-1")):
+                return 401, UNAUTHORIZED_DETAIL
+        encoding = headers.get(b"content-encoding", b"").decode("latin-1").strip()
+        if encoding and encoding.lower() != "identity":
+            return 415, (f"Content-Encoding {encoding!r} is not supported; send the body uncompressed "
+                         "(Content-Encoding absent or 'identity')")
+        return None
+
+    async def _read_body(self, headers: dict[bytes, bytes], receive: Receive) -> tuple[bytes | tuple[int, str] | None, int]:
+        """(the whole body, or (413 | 503, message), or None when the client disconnected; bytes reserved).
+
+        Refuses from Content-Length before reading, else while counting. The bytes reserved against
+        ``MMP_MAX_INFLIGHT_BODY_BYTES`` (the declared length up front, else as chunks arrive) are given back by the
+        caller when the request ends.
+        """
+        settings = self.state.settings
+        limit = settings.max_body_bytes
+        budget = settings.max_inflight_body_bytes
         cl = headers.get(b"content-length")
+        reserved = 0
         if cl is not None:
             try:
                 declared = int(cl)
             except ValueError:
                 declared = -1
             if declared > limit:
-                return f"request body of {declared} bytes exceeds the {limit} byte limit (MMP_MAX_BODY_BYTES)"
+                return (413, f"request body of {declared} bytes exceeds the {limit} byte limit (MMP_MAX_BODY_BYTES)"), 0
+            if declared > 0:
+                if self._body_bytes + declared > budget:
+                    return (503, self._budget_detail(budget)), 0
+                self._body_bytes += declared
+                reserved = declared
         chunks: list[bytes] = []
         size = 0
         while True:
             message = await receive()
             if message["type"] == "http.disconnect":
-                break
+                return None, reserved
             chunk = message.get("body", b"")
             size += len(chunk)
             if size > limit:
-                return f"request body exceeds the {limit} byte limit (MMP_MAX_BODY_BYTES)"
+                return (413, f"request body exceeds the {limit} byte limit (MMP_MAX_BODY_BYTES)"), reserved
+            if size > reserved:  # no Content-Length (chunked): reserve as the bytes arrive
+                if self._body_bytes + (size - reserved) > budget:
+                    return (503, self._budget_detail(budget)), reserved
+                self._body_bytes += size - reserved
+                reserved = size
             chunks.append(chunk)
             if not message.get("more_body", False):
                 break
-        return b"".join(chunks)
+        return b"".join(chunks), reserved
+
+    def _budget_detail(self, budget: int) -> str:
+        self.state.metrics.shed.inc(reason="body_budget")
+        return (f"request bodies in progress already hold {self._body_bytes} of the {budget} bytes allowed "
+                "(MMP_MAX_INFLIGHT_BODY_BYTES); retry later")
 
     @staticmethod
-    async def _send_json(send: Send, status: int, body: dict[str, Any], close: bool = False) -> None:
+    async def _send_json(send: Send, status: int, body: dict[str, Any], close: bool = False,
+                         headers: Sequence[tuple[bytes, bytes]] = ()) -> None:
         data = json.dumps(body).encode()
-        headers = [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode())]
+        out = [(b"content-type", b"application/json"), (b"content-length", str(len(data)).encode()), *headers]
         if close:
-            headers.append((b"connection", b"close"))
-        await send({"type": "http.response.start", "status": status, "headers": headers})
+            out.append((b"connection", b"close"))
+        await send({"type": "http.response.start", "status": status, "headers": out})
         await send({"type": "http.response.body", "body": data})
 
 
@@ -279,15 +371,26 @@ def _token_digest(value: str) -> bytes:
     return hashlib.sha256(value.encode("utf-8", "surrogateescape")).digest()
 
 
-async def require_token(request: Request) -> None:
-    """With ``MMP_API_TOKEN`` set: 401 unless ``Authorization: Bearer <token>`` (digests compared in constant time)."""
-    token = _state(request).settings.api_token
+def token_ok(settings: Settings, authorization: str) -> bool:
+    """Whether an ``Authorization`` header value carries ``MMP_API_TOKEN`` (True while no token is set).
+
+    SHA-256 digests compared in constant time, so neither the token's bytes nor its length leak through timing.
+    """
+    token = settings.api_token
     if token is None:
-        return
-    scheme, _, given = request.headers.get("authorization", "").partition(" ")
+        return True
+    scheme, _, given = authorization.partition(" ")
     ok = hmac.compare_digest(_token_digest(given.strip()), _token_digest(token.get_secret_value()))
-    if not (ok and scheme.lower() == "bearer"):
-        raise Unauthorized("missing or wrong bearer token (send 'Authorization: Bearer <MMP_API_TOKEN>')")
+    return ok and scheme.lower() == "bearer"
+
+
+async def require_token(request: Request) -> None:
+    """With ``MMP_API_TOKEN`` set: 401 unless ``Authorization: Bearer <token>``.
+
+    The edge already refused a body-carrying request without it before reading the body; this covers the rest.
+    """
+    if not token_ok(_state(request).settings, request.headers.get("authorization", "")):
+        raise Unauthorized(UNAUTHORIZED_DETAIL)
 
 
 async def require_admin(request: Request) -> None:
@@ -546,6 +649,8 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
             except (asyncio.CancelledError, Exception):  # a failed warm-up was logged by the task
                 pass
             await asyncio.to_thread(predictor.close)
+            if state.reload_executor is not None:
+                state.reload_executor.shutdown(wait=False, cancel_futures=True)
             log.info("stopped")
 
     app = FastAPI(

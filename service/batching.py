@@ -11,7 +11,10 @@ that is not full for at most ``max_wait_s`` after its first request was queued, 
 other admitted requests are still being prepared (they will join the batch). So an idle service
 adds no latency and a busy one forms large batches.
 
-A request with more agents than ``max_batch`` is never split: it runs alone in one call.
+Fair batching: no call carries more than ``max_batch`` agents. A request larger than that is split into
+chunks over several calls (its agents are still answered together, when the last chunk is done), and each
+call shares its ``max_batch`` places max-min fairly among the queued requests (:func:`fair_shares`): a
+small request waiting behind a large one rides in the very next call instead of waiting for all of it.
 
 Bounded queue: agents admitted but not yet running (being prepared or queued) may not exceed
 ``max_queue_agents``; :meth:`admit` refuses beyond that with ``Unavailable("queue_full")``.
@@ -63,10 +66,46 @@ class _Job:
     loop: asyncio.AbstractEventLoop
     future: asyncio.Future[BatchOutput]
     enqueued: float = field(default_factory=time.perf_counter)
+    taken: int = 0  # agents handed to the worker so far (chunks in order)
+    done: int = 0  # agents whose results are in
+    started: float | None = None  # when its first chunk went to the model
+    infer_s: float = 0.0
+    largest_batch: int = 0
+    trajectories: npt.NDArray[np.float32] | None = None
+    probabilities: npt.NDArray[np.float32] | None = None
 
     @property
     def agents(self) -> int:
         return int(self.raster.shape[0])
+
+    @property
+    def remaining(self) -> int:
+        return self.agents - self.taken
+
+
+def fair_shares(remaining: list[int], capacity: int) -> list[int]:
+    """Max-min fair split of ``capacity`` places among requests needing ``remaining`` agents (queue order).
+
+    Requests needing less than an equal share get all they need; the rest split what is left equally; places
+    left over by rounding go to the oldest requests first. Every share is at most what its request needs.
+    """
+    shares = [0] * len(remaining)
+    left = capacity
+    order = sorted(range(len(remaining)), key=lambda i: (remaining[i], i))
+    for k, i in enumerate(order):
+        equal = left // (len(order) - k)
+        if equal == 0:  # more requests than places left: the rest go to the oldest, below
+            break
+        share = min(remaining[i], equal)
+        shares[i] = share
+        left -= share
+    for i in range(len(remaining)):
+        if left <= 0:
+            break
+        extra = min(remaining[i] - shares[i], left)
+        shares[i] += extra
+        left -= extra
+    return shares
 
 
 def _resolve(fut: asyncio.Future[BatchOutput], value: BatchOutput | BaseException) -> None:
@@ -195,8 +234,11 @@ class MicroBatcher:
 
     # ---- worker
 
-    def _take(self) -> list[_Job] | None:
-        """Under the lock: wait for work, then for company (see module docstring); pop a batch. None = stop."""
+    def _take(self) -> list[tuple[_Job, int, int]] | None:
+        """Under the lock: wait for work, then for company (see module docstring); pick one call's chunks.
+
+        Returns (job, first agent, agents) pieces; None = stop.
+        """
         while not self._queue:
             if self._stopping:
                 self._worker_done = True
@@ -210,44 +252,68 @@ class MicroBatcher:
             if remaining <= 0:
                 break
             self._cond.wait(remaining)
-        jobs = [self._queue.popleft()]
-        total = jobs[0].agents
-        while self._queue and total + self._queue[0].agents <= self.max_batch:
-            job = self._queue.popleft()
-            jobs.append(job)
-            total += job.agents
+        jobs = list(self._queue)
+        shares = fair_shares([j.remaining for j in jobs], self.max_batch)
+        pieces: list[tuple[_Job, int, int]] = []
+        for job, share in zip(jobs, shares):
+            if share > 0:
+                pieces.append((job, job.taken, share))
+                job.taken += share
+        self._queue = deque(j for j in jobs if j.remaining > 0)  # order kept: a split request keeps its place
+        total = sum(n for _, _, n in pieces)
         self._queued_agents -= total
         self._running_agents = total
-        return jobs
+        return pieces
 
     def _worker(self) -> None:
         while True:
             with self._cond:
-                jobs = self._take()
-            if jobs is None:
+                pieces = self._take()
+            if pieces is None:
                 return
             start = time.perf_counter()
             try:
-                if len(jobs) == 1:
-                    raster, state = jobs[0].raster, jobs[0].state
+                if len(pieces) == 1 and pieces[0][2] == pieces[0][0].agents:
+                    raster, state = pieces[0][0].raster, pieces[0][0].state
                 else:
-                    raster = np.concatenate([j.raster for j in jobs], axis=0)
-                    state = np.concatenate([j.state for j in jobs], axis=0)
+                    raster = np.concatenate([j.raster[a:a + n] for j, a, n in pieces], axis=0)
+                    state = np.concatenate([j.state[a:a + n] for j, a, n in pieces], axis=0)
                 traj, probs = self._run(raster, state)
                 infer_s = time.perf_counter() - start
-                n = int(raster.shape[0])
+                total = int(raster.shape[0])
                 self.batches += 1
                 if self._on_batch is not None:
-                    self._on_batch(n, infer_s)
+                    self._on_batch(total, infer_s)
                 offset = 0
-                for j in jobs:
-                    a = j.agents
-                    out = BatchOutput(traj[offset:offset + a], probs[offset:offset + a], start - j.enqueued, infer_s, n)
-                    offset += a
-                    j.loop.call_soon_threadsafe(_resolve, j.future, out)
+                for j, a, n in pieces:
+                    if j.started is None:
+                        j.started = start
+                    j.infer_s += infer_s
+                    j.largest_batch = max(j.largest_batch, total)
+                    if a == 0 and n == j.agents:  # the whole request in one call: no copy
+                        j.trajectories, j.probabilities = traj[offset:offset + n], probs[offset:offset + n]
+                    else:
+                        if j.trajectories is None or j.probabilities is None:
+                            j.trajectories = np.empty((j.agents, *traj.shape[1:]), dtype=traj.dtype)
+                            j.probabilities = np.empty((j.agents, *probs.shape[1:]), dtype=probs.dtype)
+                        j.trajectories[a:a + n] = traj[offset:offset + n]
+                        j.probabilities[a:a + n] = probs[offset:offset + n]
+                    offset += n
+                    j.done += n
+                    if j.done == j.agents:
+                        out = BatchOutput(j.trajectories, j.probabilities, j.started - j.enqueued, j.infer_s,
+                                          j.largest_batch)
+                        j.loop.call_soon_threadsafe(_resolve, j.future, out)
             except BaseException as exc:  # every waiter must hear about the failure
-                log.exception("inference batch of %d requests failed", len(jobs))
-                for j in jobs:
+                log.exception("inference batch of %d requests failed", len(pieces))
+                failed = {id(j): j for j, _, _ in pieces}
+                with self._cond:  # the failed requests' other chunks must not run: drop them from the queue
+                    for j in failed.values():
+                        if j in self._queue:
+                            self._queue.remove(j)
+                            self._queued_agents -= j.remaining
+                            j.taken = j.agents
+                for j in failed.values():
                     try:
                         j.loop.call_soon_threadsafe(_resolve, j.future, exc)
                     except RuntimeError:  # loop closed

@@ -26,7 +26,7 @@ class JsonFormatter(logging.Formatter):
                 doc[k] = v
         if record.exc_info:
             doc["exc"] = self.formatException(record.exc_info)
-        return json.dumps(doc, default=str, ensure_ascii=False)
+        return json.dumps(doc, default=str)  # ASCII: a U+2028 in a logged URL must not split the line
 
 
 def configure_logging(level: str = "info") -> None:

@@ -213,9 +213,12 @@ class ServiceMetrics:
         self.sites = Gauge("sites_loaded", "Site maps loaded.")
         self.map_reloads = Counter("map_reloads_total", "Map folder reloads (SIGHUP or POST /admin/reload-maps), by "
                                    "result: ok, or failed (the old maps kept serving).", ("result",))
+        self.transport_refused = Counter(
+            "transport_refused_total", "Connections the transport answered and closed before the app saw a request, by "
+            "reason: header_too_large, header_timeout, body_timeout, connection_limit, evicted.", ("reason",))
         for m in (self.requests, self.latency, self.stage, self.batch_agents, self.request_agents, self.batches,
                   self.agents, self.queue_depth, self.preparing, self.inflight, self.shed, self.zeroed, self.all_failed,
-                  self.warnings, self.ready, self.model_info, self.sites, self.map_reloads):
+                  self.warnings, self.ready, self.model_info, self.sites, self.map_reloads, self.transport_refused):
             r.add(m)
 
     def render(self) -> str:

@@ -26,6 +26,7 @@ Per agent (site frame throughout; DESIGN.md §3):
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import math
 import time
@@ -142,6 +143,80 @@ def _entry(loc: list[str | int], msg: str, typ: str, value: Any = None) -> dict[
     return e
 
 
+def _max_length(model: type[Agent] | type[PredictRequest], name: str) -> int:
+    return int(next(m.max_length for m in model.model_fields[name].metadata if getattr(m, "max_length", None)))
+
+
+_AGENT_ID_MAX_CHARS = _max_length(Agent, "agent_id")
+_SITE_ID_MAX_CHARS = _max_length(PredictRequest, "site_id")
+
+
+class _DuplicateKey(ValueError):
+    def __init__(self, key: str, keys: list[str]) -> None:
+        super().__init__(key)
+        self.key = key
+        self.keys = keys
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """``json.loads`` object hook: refuses an object that names a key twice (JSON parsers keep the last silently)."""
+    doc = dict(pairs)
+    if len(doc) != len(pairs):
+        seen: set[str] = set()
+        for key, _ in pairs:
+            if key in seen:
+                raise _DuplicateKey(key, list(doc))
+            seen.add(key)
+    return doc
+
+
+def precheck_request(body: bytes, max_agents: int, max_states: int) -> None:
+    """The checks that must come before the request is materialised, cheapest first.
+
+    1. An upper bound from the raw bytes (C speed, nothing allocated): a valid request has at most
+       ``1 + max_agents · (1 + max_states)`` JSON objects, plus the ``{`` its strings may hold (agent ids of at
+       most 128 characters, a site id of at most 64), so a body with more ``{`` is refused at once (413).
+    2. One pass of the standard JSON parser (about as fast as the schema parse, ~5x the body in memory while it
+       runs) that refuses duplicate keys (422 naming the key) and counts agents (413) and each agent's states (422)
+       before the schema parse builds a model object per state.
+
+    Bodies it cannot parse pass through: the schema parse names their problem.
+    """
+    objects = 1 + max_agents * (1 + max_states)
+    braces = body.count(b"{")
+    if braces > objects + max_agents * _AGENT_ID_MAX_CHARS + _SITE_ID_MAX_CHARS:
+        raise TooLarge(f"request body holds {braces} '{{' characters; a request of at most {max_agents} agents "
+                       f"(MMP_MAX_AGENTS_PER_REQUEST) with at most {max_states} states each (MMP_MAX_HISTORY_STATES) "
+                       f"holds at most {objects} JSON objects")
+    try:
+        doc = json.loads(body, object_pairs_hook=_unique_keys)
+    except _DuplicateKey as exc:
+        raise RequestInvalid([_entry(["body"], f"duplicate key {exc.key!r} in a JSON object (keys {exc.keys}); "
+                                     "every key may appear once per object", "duplicate_key", exc.key)]) from None
+    except (ValueError, RecursionError):
+        return
+    agents = doc.get("agents") if isinstance(doc, dict) else None
+    if not isinstance(agents, list):
+        return
+    if len(agents) > max_agents:
+        raise TooLarge(f"{len(agents)} agents in one request; at most {max_agents} are allowed "
+                       "(MMP_MAX_AGENTS_PER_REQUEST)")
+    errors = []
+    for i, agent in enumerate(agents):
+        history = agent.get("history") if isinstance(agent, dict) else None
+        if isinstance(history, list) and len(history) > max_states:
+            errors.append(_history_too_long(i, len(history), max_states))
+            if len(errors) >= MAX_ERRORS:
+                break
+    if errors:
+        raise RequestInvalid(errors)
+
+
+def _history_too_long(index: int, states: int, max_states: int) -> dict[str, Any]:
+    return _entry(["body", "agents", index, "history"],
+                  f"has {states} states; at most {max_states} are accepted (MMP_MAX_HISTORY_STATES)", "too_long")
+
+
 def parse_request(body: bytes) -> PredictRequest:
     """JSON bytes → :class:`PredictRequest`; ``RequestInvalid`` with FastAPI-style entries (NaN/Infinity refused)."""
     try:
@@ -246,7 +321,7 @@ class Predictor:
         self._admissible()
         t0 = time.perf_counter()
         if len(body) <= INLINE_MAX_BODY_BYTES and self.settings.inline_max_agents > 0:
-            req = parse_request(body)  # small: cheaper here than a thread hop
+            req = self._parse(body)  # small: cheaper here than a thread hop
             if len(req.agents) <= self.settings.inline_max_agents:
                 prepared, ticket = self._prepare(req, single, t0)
             else:
@@ -292,6 +367,10 @@ class Predictor:
         if not cfut.cancelled() and cfut.exception() is None:
             self.batcher.release(cfut.result()[1])
 
+    def _parse(self, body: bytes) -> PredictRequest:
+        precheck_request(body, self.settings.max_agents_per_request, self.settings.max_history_states)
+        return parse_request(body)
+
     def _check(self, req: PredictRequest, single: bool) -> SiteMap:
         """The per-request limits and the site lookup (before any reservation)."""
         n = len(req.agents)
@@ -312,7 +391,7 @@ class Predictor:
         ticket: Ticket | None = early
         try:
             if isinstance(req, bytes):
-                req = parse_request(req)
+                req = self._parse(req)
             if site is None:
                 site = self._check(req, single)
             n = len(req.agents)
@@ -384,8 +463,7 @@ class Predictor:
             else:
                 seen[agent.agent_id] = i
             if len(agent.history) > self.settings.max_history_states:
-                errors.append(_entry([*base, "history"], f"has {len(agent.history)} states; at most "
-                                     f"{self.settings.max_history_states} are accepted (MMP_MAX_HISTORY_STATES)", "too_long"))
+                errors.append(_history_too_long(i, len(agent.history), self.settings.max_history_states))
                 continue
             for j, s in enumerate(agent.history):
                 for f in need:

@@ -73,11 +73,44 @@ class Settings(BaseSettings):
         "'outside_site_bounds' warning, m.",
     )
 
+    # ---- transport: limits on what a client controls before its request reaches the app (service/transport.py)
+    max_header_bytes: int = Field(
+        default=16 * 1024, ge=1024, le=1 << 20,
+        description="Largest request line + header block, bytes (431 and the connection closed above).",
+    )
+    header_timeout_s: float = Field(
+        default=10.0, gt=0.0, le=600.0,
+        description="A request's headers must arrive within this many seconds of its first byte (of the connection "
+        "opening, for the first request) (408 and the connection closed otherwise), s.",
+    )
+    body_timeout_s: float = Field(
+        default=20.0, gt=0.0, le=3600.0,
+        description="Total deadline for a request body from the end of its headers, however slowly it arrives (408 "
+        "and the connection closed otherwise), s.",
+    )
+    max_connections: int = Field(
+        default=512, ge=8, le=1_000_000,
+        description="Open client connections per process. At the cap a new connection evicts the longest-waiting one "
+        "without a request in progress, or gets 503 when every one has a request in progress. Lowered at start-up "
+        "to the file-descriptor limit minus a reserve of 320 (logged).",
+    )
+    max_inflight_body_bytes: int = Field(
+        default=64 << 20, ge=1024, le=1 << 34,
+        description="Request body bytes being received or held by requests in progress, all connections together; "
+        "a request that would pass it gets 503 + Retry-After before its body is read, bytes.",
+    )
+
     # ---- access
     api_token: SecretStr | None = Field(
         default=None,
         description="Bearer token required on /predict, /v1/render and /admin/* (401 when missing or wrong, compared "
         "in constant time); unset or empty = open, and admin calls disabled. Probes and /metrics stay open.",
+    )
+
+    reload_allow_removal: bool = Field(
+        default=False,
+        description="Let a map reload drop a loaded site whose file left MMP_MAPS_DIR (otherwise such a reload is "
+        "refused with 409 and the loaded maps keep serving).",
     )
 
     # ---- lifecycle
@@ -111,6 +144,11 @@ class Settings(BaseSettings):
             raise ValueError(
                 f"max_queue_agents ({self.max_queue_agents}) must be >= max_agents_per_request ({self.max_agents_per_request}), "
                 "or a full-size request could never be admitted"
+            )
+        if self.max_inflight_body_bytes < self.max_body_bytes:
+            raise ValueError(
+                f"max_inflight_body_bytes ({self.max_inflight_body_bytes}) must be >= max_body_bytes "
+                f"({self.max_body_bytes}), or a full-size body could never be read"
             )
         return self
 

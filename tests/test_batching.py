@@ -72,7 +72,7 @@ def test_coalesces_and_routes_results() -> None:
         b.stop()
 
 
-def test_respects_max_batch_and_never_splits() -> None:
+def test_respects_max_batch_and_splits_large_requests() -> None:
     model = FakeModel(delay_s=0.005)
     b = _batcher(model, max_batch=4)
 
@@ -85,7 +85,52 @@ def test_respects_max_batch_and_never_splits() -> None:
 
     try:
         asyncio.run(main())
-        assert sorted(model.calls) == [3, 3, 3, 6], model.calls  # 3+3 > 4; the 6-agent request runs alone, whole
+        assert max(model.calls) <= 4 and sum(model.calls) == 15, model.calls  # the 6-agent request is split, too
+        assert len(model.calls) == 4, model.calls  # and the places are used: 15 agents in ceil(15 / 4) calls
+    finally:
+        b.stop()
+
+
+def test_fair_shares() -> None:
+    from service.batching import fair_shares
+
+    assert fair_shares([256, 1], 64) == [63, 1]  # the small request rides along whole
+    assert fair_shares([256, 256, 256, 1], 64) == [21, 21, 21, 1]
+    assert fair_shares([10, 2, 3], 64) == [10, 2, 3]
+    assert fair_shares([5] * 20, 8) == [5, 3] + [0] * 18  # more requests than places: the oldest first
+    assert fair_shares([], 8) == []
+    for remaining in ([7, 1, 300], [64, 64], [1] * 70, [3, 200, 5, 9]):
+        shares = fair_shares(remaining, 64)
+        assert sum(shares) == min(64, sum(remaining)) and all(0 <= s <= r for s, r in zip(shares, remaining))
+
+
+def test_small_request_is_not_starved_by_a_large_one() -> None:
+    """A 1-agent request queued behind a 256-agent one is answered after one call, not after all of it."""
+    model = FakeModel(delay_s=0.01)
+    b = _batcher(model, max_batch=16, max_queue_agents=512)
+    finished: list[str] = []
+
+    async def main() -> None:
+        big_ticket = b.admit(256)
+
+        async def big() -> None:
+            out = await b.infer(big_ticket, *_arrays([k % 250 for k in range(256)]))
+            assert out.trajectories[:, 0, 0, 0].tolist() == [k % 250 for k in range(256)]  # in order, all of it
+            assert out.batch_agents <= 16
+            finished.append("big")
+
+        async def small() -> None:
+            await asyncio.sleep(0.015)  # the large one is already running its first chunks
+            out = await b.infer(b.admit(1), *_arrays([251]))
+            assert out.trajectories[0, 0, 0, 0] == 251
+            finished.append("small")
+
+        await asyncio.gather(big(), small())
+
+    try:
+        asyncio.run(main())
+        assert finished == ["small", "big"]
+        assert max(model.calls) <= 16 and sum(model.calls) == 257, model.calls
     finally:
         b.stop()
 

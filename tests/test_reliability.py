@@ -190,11 +190,26 @@ def test_admin_reload_adds_sites_and_a_bad_map_keeps_the_old_ones(secured: AppCl
     text = secured.get("/metrics").text
     assert 'mmp_map_reloads_total{result="ok"} 1' in text and 'mmp_map_reloads_total{result="failed"} 1' in text
 
-    bad.unlink()
-    assert secured.post("/admin/reload-maps", b"", headers=AUTH).status_code == 200
-    assert site_ids() == ["demo-pit"]
-    r = secured.post("/predict", body([road_agent("a", 0.0)], site_id="bench-7"), headers=AUTH)
-    assert r.status_code == 404 and r.json()["loaded_sites"] == ["demo-pit"]
+    bad.unlink()  # now the folder is valid, but it no longer holds bench-7: dropping a site is refused
+    r = secured.post("/admin/reload-maps", b"", headers=AUTH)
+    assert r.status_code == 409 and "bench-7" in r.json()["detail"] and "MMP_RELOAD_ALLOW_REMOVAL" in r.json()["detail"]
+    assert site_ids() == ["bench-7", "demo-pit"]
+    assert secured.post("/predict", body([road_agent("a", 0.0)], site_id="bench-7"), headers=AUTH).status_code == 200
+    assert 'mmp_map_reloads_total{result="failed"} 2' in secured.get("/metrics").text
+
+
+def test_reload_drops_a_site_only_when_allowed(tmp_path: Path, maps_dir: Path) -> None:
+    extra = _copy_site(maps_dir, "bench-7")
+    c = _client(tmp_path, maps_dir, api_token=TOKEN, reload_allow_removal=True)
+    try:
+        assert sorted(s["id"] for s in c.get("/v1/sites").json()["sites"]) == ["bench-7", "demo-pit"]
+        extra.unlink()
+        r = c.post("/admin/reload-maps", b"", headers=AUTH)
+        assert r.status_code == 200 and r.json()["sites"] == ["demo-pit"], r.text
+        r = c.post("/predict", body([road_agent("a", 0.0)], site_id="bench-7"), headers=AUTH)
+        assert r.status_code == 404 and r.json()["loaded_sites"] == ["demo-pit"]
+    finally:
+        c.close()
 
 
 def test_requests_during_reload_all_succeed(secured: AppClient, maps_dir: Path) -> None:
