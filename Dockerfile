@@ -46,7 +46,12 @@ ENV PATH=/opt/venv/bin:$PATH \
     MMP_ORT_INTRA_OP_THREADS=1 \
     MMP_PREPARE_THREADS=2 \
     MMP_DRAIN_DELAY_S=2 \
-    MMP_GRACEFUL_TIMEOUT_S=20
+    MMP_GRACEFUL_TIMEOUT_S=20 \
+    MMP_MAX_HEADER_BYTES=16384 \
+    MMP_HEADER_TIMEOUT_S=10 \
+    MMP_BODY_TIMEOUT_S=20 \
+    MMP_MAX_CONNECTIONS=512 \
+    MMP_MAX_INFLIGHT_BODY_BYTES=67108864
 SHELL ["/bin/sh", "-eu", "-c"]
 RUN (getent group 10001 >/dev/null || groupadd --system --gid 10001 mmp) \
  && (getent passwd 10001 >/dev/null || useradd --system --uid 10001 --gid 10001 --no-create-home --home-dir /app --shell /usr/sbin/nologin mmp)
@@ -66,4 +71,6 @@ EXPOSE 8000
 STOPSIGNAL SIGTERM
 # Ready = model loaded, warmed up, not draining. start-period covers the model load and warm-up.
 HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 CMD ["python3", "/app/healthcheck.py"]
-CMD ["python3", "-m", "service"]
+# SIGHUP (reload the maps) is ignored from the first instant: the shell's trap is inherited through exec until
+# service/__main__.py installs its own handler; python3 then runs as PID 1 and receives SIGTERM itself.
+CMD ["/bin/sh", "-c", "trap '' HUP; exec python3 -m service"]

@@ -466,7 +466,7 @@ def _routes(app: FastAPI) -> None:
         predictor = await get_predictor(request)
         _require_json(request)
         body = await request.body()
-        data = await predictor.predict(body, request.scope.get("mmp"))
+        data = await predictor.predict_and_trim(body, request.scope.get("mmp"))
         return Response(data, media_type="application/json")
 
     @app.post(

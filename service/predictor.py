@@ -78,6 +78,33 @@ _STATE_HIGH = np.array([MAX_SPEED_MPS, MAX_ABS_ACCEL_MPS2, MAX_ABS_YAW_RATE_RADP
 State = Literal["warming_up", "ready", "draining", "stopped", "failed"]
 
 
+# After a request with a body this large (~100 agents), the C heap is trimmed, so the pages its parse, rasters and
+# response freed go back to the OS (measured 2026-12-16, default model, 2 cores: three 256-agent requests left the
+# process at 233 MB resident with the trim, 240 MB without, 214 MB idle). Inference never runs more than
+# MMP_MAX_BATCH_AGENTS agents at once, which bounds onnxruntime's arena.
+TRIM_AFTER_BODY_BYTES = 64 * 1024
+
+
+def _libc_trim() -> Any:
+    try:
+        import ctypes
+        import ctypes.util
+
+        name = ctypes.util.find_library("c")
+        return getattr(ctypes.CDLL(name), "malloc_trim", None) if name else None
+    except (OSError, AttributeError):
+        return None
+
+
+_MALLOC_TRIM = _libc_trim()
+
+
+def release_memory() -> None:
+    """Give the C heap's free pages back to the OS (glibc ``malloc_trim``; a no-op elsewhere)."""
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
+
+
 @dataclass
 class Resources:
     """What the service loads at start-up."""
@@ -305,6 +332,13 @@ class Predictor:
         if self._inline(prepared):
             return self._finish_predict(prepared, out)
         return await self._in_pool(self._finish_predict, prepared, out)
+
+    async def predict_and_trim(self, body: bytes, info: dict[str, Any] | None = None) -> bytes:
+        """:meth:`predict`, then, after a large request, free memory back to the OS (see :func:`release_memory`)."""
+        data = await self.predict(body, info)
+        if len(body) >= TRIM_AFTER_BODY_BYTES:
+            await asyncio.get_running_loop().run_in_executor(self.executor, release_memory)
+        return data
 
     async def render(self, body: bytes, info: dict[str, Any] | None = None) -> bytes:
         """``POST /v1/render``: JSON body with one agent → PNG bytes."""

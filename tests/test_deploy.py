@@ -173,7 +173,8 @@ def test_dockerfile_contract() -> None:
     assert len(re.findall(r"^FROM \$\{BASE\}", text, re.M)) == 2, "multi-stage on the BASE build argument"
     assert _dockerfile_uid() != 0
     assert re.search(rf"^EXPOSE {Settings.model_fields['port'].default}$", text, re.M)
-    assert re.search(r'^CMD \["python3", "-m", "service"\]$', text, re.M), "exec-form CMD"
+    # exec-form CMD; the shell only ignores SIGHUP and execs the service (PID 1 is python3)
+    assert re.search(r"""^CMD \["/bin/sh", "-c", "trap '' HUP; exec python3 -m service"\]$""", text, re.M), "CMD"
     assert re.search(r"^HEALTHCHECK .*CMD \[", text, re.M)
     assert "/health/ready" in (REPO / "deploy" / "docker" / "healthcheck.py").read_text()
     assert "STOPSIGNAL SIGTERM" in text and "--time 30" in text

@@ -342,8 +342,9 @@ def test_oversized_history_never_materialises(tmp: Path) -> None:
         r = httpx.post(srv.url + "/predict", content=huge, headers={"content-type": "application/json"}, timeout=30)
         took = time.monotonic() - t0
         assert r.status_code == 413 and "MMP_MAX_HISTORY_STATES" in r.json()["detail"], r.text[:300]
+        history = ",".join([states] * 5000)
         long_history = ('{"site_id": "demo-pit", "agents": [' + ",".join(
-            '{"agent_id": "a%d", "history": [%s]}' % (i, ",".join([states] * 5000)) for i in range(4)) + "]}").encode()
+            f'{{"agent_id": "a{i}", "history": [{history}]}}' for i in range(4)) + "]}").encode()
         r = httpx.post(srv.url + "/predict", content=long_history, headers={"content-type": "application/json"},
                        timeout=30)
         assert r.status_code == 422, r.text[:300]
@@ -390,3 +391,43 @@ def test_small_transport_items(tmp: Path) -> None:
                        headers={"content-type": "application/json", "content-encoding": "gzip"})
         assert r.status_code == 415 and "Content-Encoding 'gzip'" in r.json()["detail"]
         srv.probe()
+
+
+def test_request_cancelled_at_shutdown_gets_json_503(tmp: Path) -> None:
+    """Was: requests cancelled past the graceful timeout got uvicorn's plain-text 500."""
+    import asyncio
+
+    from service.api import AppState, EdgeMiddleware, create_app
+    from service.metrics import ServiceMetrics
+    from service.settings import Settings
+
+    settings = Settings(model_path=tmp / "none.onnx", retry_after_s=3)
+    state = AppState(settings=settings, metrics=ServiceMetrics())
+
+    async def slow_app(scope: Any, receive: Any, send: Any) -> None:
+        await asyncio.sleep(60)
+
+    edge = EdgeMiddleware(slow_app, fastapi_app=create_app(settings), state=state)
+    sent: list[dict[str, Any]] = []
+
+    async def main() -> None:
+        async def receive() -> dict[str, Any]:
+            return {"type": "http.request", "body": b"{}", "more_body": False}
+
+        async def send(message: dict[str, Any]) -> None:
+            sent.append(message)
+
+        scope = {"type": "http", "method": "POST", "path": "/predict", "headers": [], "client": ("127.0.0.1", 1)}
+        task = asyncio.create_task(edge(scope, receive, send))
+        await asyncio.sleep(0.05)
+        task.cancel(msg="Task cancelled, timeout graceful shutdown exceeded")  # what uvicorn does
+        await task
+
+    asyncio.run(main())
+    start, payload = sent
+    assert start["status"] == 503
+    headers = dict(start["headers"])
+    assert headers[b"content-type"] == b"application/json" and headers[b"retry-after"] == b"3"
+    doc = json.loads(payload["body"])
+    assert doc["reason"] == "stopping" and "shutting down" in doc["detail"]
+    assert 'mmp_shed_requests_total{reason="stopping"} 1' in state.metrics.render()

@@ -56,6 +56,13 @@ spec:
             - {name: MMP_MAX_QUEUE_AGENTS, value: "1024"}
             - {name: MMP_DRAIN_DELAY_S, value: "5"}
             - {name: MMP_GRACEFUL_TIMEOUT_S, value: "20"}
+            # transport limits: with them a replica's memory stays far inside its limit whatever clients send
+            # (reports/reliability.md, "Hostile transport")
+            - {name: MMP_MAX_HEADER_BYTES, value: "16384"}
+            - {name: MMP_HEADER_TIMEOUT_S, value: "10"}
+            - {name: MMP_BODY_TIMEOUT_S, value: "20"}
+            - {name: MMP_MAX_CONNECTIONS, value: "512"}
+            - {name: MMP_MAX_INFLIGHT_BODY_BYTES, value: "67108864"}
             - {name: MMP_LOG_LEVEL, value: info}
             - name: MMP_API_TOKEN
               valueFrom:
