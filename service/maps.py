@@ -10,16 +10,31 @@ A :class:`SiteMap` holds that geometry in the site frame (metres, +x east, +y no
 pre-rendered drivable bitmap for fast cropping (``bitmap_pixel_size_m``, default 0.5 m:
 4 MB per km², one uint8 per pixel), tiles of the geometry for drawing windows finer than
 the bitmap, bounds and drive side.
+
+Loading is vectorised so that a large map (a million vertices) loads in a few seconds and a
+reload in a background thread does not starve the request threads of the GIL: positions are
+checked a chunk at a time with C-level passes (the per-vertex check only runs on a chunk that
+fails, to name the first bad vertex exactly as before), the JSON parse gives the GIL away
+often (a Python ``parse_float``, a 0.5 ms switch interval while it runs), the cyclic garbage
+collector is paused while the parsed document is alive, GEOS is called through the shapely
+functions that release the GIL, and tiles are clipped recursively (halving blocks of tiles)
+instead of clipping each tile from the whole geometry.
 """
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
 import re
+import sys
 import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from operator import itemgetter
 from pathlib import Path
 from typing import Any, Literal
 
@@ -64,6 +79,21 @@ class Bitmap:
         return np.array([[s, 0.0, -self.x0_m * s], [0.0, -s, self.y_top_m * s], [0.0, 0.0, 1.0]])
 
 
+@dataclass(frozen=True)
+class MapRepair:
+    """An invalid feature geometry repaired on load (``shapely.make_valid``, polygonal parts kept)."""
+
+    feature: int  # index in the file's ``features``
+    geometry_type: str  # "Polygon" or "MultiPolygon"
+    reason: str  # GEOS ``explain_validity``, e.g. "Self-intersection[20 20]"
+    area_before_m2: float  # area of the invalid geometry as ``buffer(0)`` reads it, m²
+    area_after_m2: float  # area of the repaired geometry, m²
+
+    def summary(self) -> dict[str, Any]:
+        return {"feature": self.feature, "reason": self.reason, "area_before_m2": self.area_before_m2,
+                "area_after_m2": self.area_after_m2}
+
+
 @dataclass
 class SiteMap:
     """One loaded site, site frame throughout."""
@@ -79,6 +109,9 @@ class SiteMap:
     bitmap: Bitmap
     source: str = ""
     warnings: list[str] = field(default_factory=list)
+    repairs: list[MapRepair] = field(default_factory=list)
+    # seconds per loading stage (read, json, validate, union, bitmap, tiles), for logs and bench/bench_maps.py
+    load_timings_s: dict[str, float] = field(default_factory=dict, repr=False, compare=False)
     _tiles: list[BaseGeometry] = field(default_factory=list, repr=False)
     _tile_tree: STRtree | None = field(default=None, repr=False)
     # GEOS prepared geometries are not thread-safe (libgeos/geos#825): shapely releases the GIL, and two
@@ -104,8 +137,10 @@ class SiteMap:
     def __post_init__(self) -> None:
         shapely.prepare(self.drivable)
         if not self._tiles:
+            t0 = time.perf_counter()
             self._tiles = _make_tiles(self.drivable, TILE_SIZE_M)
             self._tile_tree = STRtree(self._tiles) if self._tiles else None
+            self.load_timings_s["tiles"] = time.perf_counter() - t0
 
     def tiles_in(self, window: BaseGeometry) -> list[BaseGeometry]:
         """Pieces of the drivable geometry (≤ ``TILE_SIZE_M`` square each) that touch ``window``."""
@@ -133,22 +168,48 @@ class SiteMap:
             "drive_side": self.drive_side,
             "bounds_m": list(self.bounds_m),
             "drivable_area_m2": float(self.drivable.area),
+            "repaired": bool(self.repairs),
+            "repairs": [r.summary() for r in self.repairs],
         }
 
 
 def _make_tiles(geom: BaseGeometry, tile_m: float) -> list[BaseGeometry]:
+    """``geom`` clipped to each cell of a ``tile_m`` grid from its lower-left bounds; cells with area, column-major.
+
+    Clipped recursively: a block of cells is halved along its longer side and each half clipped from
+    the block's piece, so every vertex is clipped O(log cells) times rather than once per cell (clipping
+    each cell from the whole geometry was O(cells × vertices): 12 s for a 1 M-vertex, 2000-tile site).
+    Block edges are grid lines computed as ``x0 + i * tile_m``, the same floats as each cell's own edges.
+    """
     if geom.is_empty:
         return []
     x0, y0, x1, y1 = geom.bounds
-    tiles: list[BaseGeometry] = []
     nx = max(1, math.ceil((x1 - x0) / tile_m))
     ny = max(1, math.ceil((y1 - y0) / tile_m))
-    for i in range(nx):
-        for j in range(ny):
-            piece = shapely.clip_by_rect(geom, x0 + i * tile_m, y0 + j * tile_m, x0 + (i + 1) * tile_m, y0 + (j + 1) * tile_m)
-            if not piece.is_empty and piece.area > 0:
-                tiles.append(piece)
-    return tiles
+
+    def clip(piece: BaseGeometry, i0: int, i1: int, j0: int, j1: int) -> BaseGeometry | None:
+        out = shapely.clip_by_rect(piece, x0 + i0 * tile_m, y0 + j0 * tile_m, x0 + i1 * tile_m, y0 + j1 * tile_m)
+        return None if out.is_empty or not out.area > 0 else out
+
+    tiles: dict[tuple[int, int], BaseGeometry] = {}
+    root = clip(geom, 0, nx, 0, ny) if nx * ny == 1 else geom
+    work: list[tuple[BaseGeometry, int, int, int, int]] = [(root, 0, nx, 0, ny)] if root is not None else []
+    while work:
+        piece, i0, i1, j0, j1 = work.pop()
+        if i1 - i0 == 1 and j1 - j0 == 1:
+            tiles[(i0, j0)] = piece
+            continue
+        if i1 - i0 >= j1 - j0:
+            im = (i0 + i1) // 2
+            halves = ((i0, im, j0, j1), (im, i1, j0, j1))
+        else:
+            jm = (j0 + j1) // 2
+            halves = ((i0, i1, j0, jm), (i0, i1, jm, j1))
+        for h in halves:
+            part = clip(piece, *h)
+            if part is not None:
+                work.append((part, *h))
+    return [tiles[k] for k in sorted(tiles)]
 
 
 def polygon_rings(geom: BaseGeometry) -> list[npt.NDArray[np.float64]]:
@@ -236,10 +297,62 @@ def _check_position(source: str, where: str, pos: Any) -> tuple[float, float]:
     return lon_f, lat_f
 
 
+_CHUNK = 32768  # positions per vectorised check: each C-level pass holds the GIL ~1 ms
+_POSITION_TYPES = frozenset((list, tuple))
+_NUMBER_TYPES = frozenset((float, int))  # exact types: bool (an int subclass) and "1.5" are refused
+_lon_of, _lat_of = itemgetter(0), itemgetter(1)
+
+
+def _positions_fast(part: list[Any]) -> npt.NDArray[np.float64] | None:
+    """(n, 2) lon/lat of ``part`` when every position passes :func:`_check_position`; ``None`` when unsure.
+
+    C-level passes only (``map``/``set``/numpy): positions must be exactly lists or tuples, lon and lat
+    exactly ``float`` or ``int`` (extra elements, an altitude, are ignored as before), and finite and in
+    range. ``None`` never means an error by itself: the caller then runs the exact per-vertex check.
+    """
+    if not set(map(type, part)) <= _POSITION_TYPES:
+        return None
+    try:
+        lon = list(map(_lon_of, part))
+        lat = list(map(_lat_of, part))  # IndexError: a position shorter than 2
+    except IndexError:
+        return None
+    if not (set(map(type, lon)) | set(map(type, lat))) <= _NUMBER_TYPES:
+        return None
+    out = np.empty((len(part), 2), dtype=np.float64)
+    try:
+        out[:, 0] = lon
+        out[:, 1] = lat
+    except OverflowError:  # an int beyond float range: the per-vertex check says what it said before
+        return None
+    lo, la = out[:, 0], out[:, 1]
+    if not bool(np.all((lo >= -180.0) & (lo <= 180.0) & (la >= -90.0) & (la <= 90.0))):  # NaN fails too
+        return None
+    return out
+
+
+def _ring_positions(source: str, where: str, ring: list[Any]) -> npt.NDArray[np.float64]:
+    """Validated (n, 2) lon/lat of a ring; raises the same :class:`MapError` as checking vertex by vertex.
+
+    Chunks are checked in order, so the first chunk the fast check refuses holds the first bad vertex;
+    the per-vertex check runs on that chunk only and names it (file, feature, ring, vertex, value).
+    """
+    chunks: list[npt.NDArray[np.float64]] = []
+    for start in range(0, len(ring), _CHUNK):
+        part = ring[start : start + _CHUNK]
+        pts = _positions_fast(part)
+        if pts is None:
+            pts = np.array(
+                [_check_position(source, f"{where}[{start + k}]", p) for k, p in enumerate(part)], dtype=np.float64
+            )
+        chunks.append(pts)
+    return chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
+
+
 def _ring_to_site(source: str, where: str, ring: Any, proj: SiteProjection) -> npt.NDArray[np.float64]:
     if not isinstance(ring, list) or len(ring) < 4:
         raise _err(source, where, f"a linear ring needs at least 4 positions, got {len(ring) if isinstance(ring, list) else ring!r}")
-    pts = np.array([_check_position(source, f"{where}[{i}]", p) for i, p in enumerate(ring)], dtype=np.float64)
+    pts = _ring_positions(source, where, ring)
     if not np.array_equal(pts[0], pts[-1]):
         raise _err(source, where, f"ring is not closed: first {pts[0].tolist()} != last {pts[-1].tolist()}")
     x, y = proj.to_site(pts[:, 0], pts[:, 1])
@@ -254,7 +367,8 @@ def _polygon_from_coords(source: str, where: str, coords: Any, proj: SiteProject
 
 
 def _feature_geometry(
-    source: str, index: int, feat: Any, proj: SiteProjection, repair: bool, warnings: list[str]
+    source: str, index: int, feat: Any, proj: SiteProjection, repair: bool, warnings: list[str],
+    repairs: list[MapRepair],
 ) -> tuple[str, BaseGeometry]:
     where = f"features[{index}]"
     if not isinstance(feat, dict) or feat.get("type") != "Feature":
@@ -278,7 +392,7 @@ def _feature_geometry(
         )
     else:
         raise _err(source, f"{where}.geometry", f"type {gtype!r} is not Polygon or MultiPolygon")
-    if not shape.is_valid:
+    if not shapely.is_valid(shape):  # the function releases the GIL; the property (a scalar fast path) does not
         why = explain_validity(shape)
         if not repair:
             raise _err(source, where, f"invalid {gtype} ({why})")
@@ -287,12 +401,14 @@ def _feature_geometry(
         fixed_poly = MultiPolygon(polys) if polys else Polygon()
         if fixed_poly.is_empty or fixed_poly.area <= 0:
             raise _err(source, where, f"invalid {gtype} ({why}) cannot be repaired into an area")
+        fix = MapRepair(index, str(gtype), why, float(shape.buffer(0).area), float(fixed_poly.area))
         msg = (
-            f"{source}: {where}: repaired invalid {gtype} ({why}); area {shape.buffer(0).area:.1f} m² "
-            f"-> {fixed_poly.area:.1f} m²"
+            f"{source}: {where}: repaired invalid {gtype} ({why}); area {fix.area_before_m2:.1f} m² "
+            f"-> {fix.area_after_m2:.1f} m²"
         )
         log.warning(msg)
         warnings.append(msg)
+        repairs.append(fix)
         shape = fixed_poly
     if shape.is_empty or shape.area <= 0:
         raise _err(source, where, f"{gtype} encloses no area")
@@ -332,21 +448,26 @@ def parse_site_map(
         raise _err(source, "features", "must be a list")
     proj = SiteProjection(lon0, lat0)
     warnings: list[str] = []
+    repairs: list[MapRepair] = []
     drivable: list[BaseGeometry] = []
     blocked: list[BaseGeometry] = []
+    t0 = time.perf_counter()
     for i, feat in enumerate(features):
-        cls, shape = _feature_geometry(source, i, feat, proj, repair, warnings)
+        cls, shape = _feature_geometry(source, i, feat, proj, repair, warnings, repairs)
         (drivable if cls == "drivable" else blocked).append(shape)
     if not drivable:
         raise _err(source, "features", "no 'drivable' feature: the drivable area is empty")
+    t1 = time.perf_counter()
     area = shapely.unary_union(drivable)
     if blocked:
-        area = area.difference(shapely.unary_union(blocked))
+        area = shapely.difference(area, shapely.unary_union(blocked))  # as is_valid: the function frees the GIL
     polys = iter_polygons(area)
     area = MultiPolygon(polys) if len(polys) != 1 else polys[0]
     if area.is_empty or area.area <= 1.0:
         raise _err(source, "features", "drivable area is empty after removing non_drivable features")
+    t2 = time.perf_counter()
     bm = render_bitmap(area, bitmap_pixel_size_m, margin_m=2.0 * bitmap_pixel_size_m)
+    t3 = time.perf_counter()
     bx0, by0, bx1, by1 = area.bounds
     return SiteMap(
         site_id=site_id,
@@ -360,19 +481,114 @@ def parse_site_map(
         bitmap=bm,
         source=source,
         warnings=warnings,
+        repairs=repairs,
+        load_timings_s={"validate": t1 - t0, "union": t2 - t1, "bitmap": t3 - t2},
     )
+
+
+def _parse_float(text: str) -> float:
+    # A Python-level parse_float makes the C JSON scanner run bytecode once per number, where the
+    # interpreter can hand the GIL to a waiting thread (after a switch interval): a 30 MB map then stalls
+    # other threads for milliseconds, not for the whole parse (0.3-0.8 s). Costs ~0.1 s per million positions.
+    return float(text)
+
+
+@contextmanager
+def _gc_paused() -> Iterator[None]:
+    """Pause the cyclic GC while a large parsed document is alive.
+
+    A parsed map is millions of lists; with the collector on, the parse re-traverses them again and
+    again (a 1 M-vertex map parsed in 0.75 s instead of 0.26 s), each full collection holding the GIL
+    for ~0.1 s. A JSON tree has no reference cycles and is freed by reference counting.
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
+_switch_lock = threading.Lock()
+_switch_users = 0
+_switch_saved_s = 0.005
+
+
+@contextmanager
+def _short_switch_interval(seconds: float = 0.0005) -> Iterator[None]:
+    """Shorten the interpreter's switch interval (default 5 ms) while a GIL-bound step runs.
+
+    During the JSON parse the loading thread runs bytecode all the time; every time another thread
+    gives the GIL up for a C call it then waits a whole switch interval to get it back, so a request
+    with a few dozen such hand-offs took 10-50 ms longer. With 0.5 ms it does not notice. Process-wide,
+    so kept short and restored; overlapping loads share one setting and the last one restores it.
+    """
+    global _switch_users, _switch_saved_s
+    with _switch_lock:
+        if _switch_users == 0:
+            _switch_saved_s = sys.getswitchinterval()
+            sys.setswitchinterval(min(seconds, _switch_saved_s))
+        _switch_users += 1
+    try:
+        yield
+    finally:
+        with _switch_lock:
+            _switch_users -= 1
+            if _switch_users == 0:
+                sys.setswitchinterval(_switch_saved_s)
+
+
+def _free_gradually(doc: Any) -> None:
+    """Empty a parsed (valid) map document ring by ring, in slices, so that no single deallocation
+    holds the GIL for long (freeing a 1 M-position document at once takes ~40 ms)."""
+    features = doc.get("features") if isinstance(doc, dict) else None
+    while isinstance(features, list) and features:
+        feat = features.pop()
+        geom = feat.get("geometry") if isinstance(feat, dict) else None
+        coords = geom.get("coordinates") if isinstance(geom, dict) else None
+        stack = [coords]
+        while stack:
+            node = stack.pop()
+            if not isinstance(node, list) or not node:
+                continue
+            if isinstance(node[0], list) and node[0] and isinstance(node[0][0], list):
+                stack.extend(node)  # rings of a polygon, polygons of a multipolygon
+                node.clear()
+            else:  # a ring: positions
+                while node:
+                    del node[-_CHUNK:]
 
 
 def load_site_map(path: str | Path, **kwargs: Any) -> SiteMap:
     """Read and validate one ``.geojson`` map file (see :func:`parse_site_map`)."""
     p = Path(path)
+    t0 = time.perf_counter()
     try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
+        text = p.read_text(encoding="utf-8")  # one 30 MB str: ~15 ms with the GIL (allocation), unavoidable
     except OSError as exc:
         raise MapError(f"{p}: cannot read: {exc.strerror or exc}") from exc
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except UnicodeDecodeError as exc:
         raise MapError(f"{p}: not valid JSON: {exc}") from exc
-    return parse_site_map(doc, str(p), **kwargs)
+    t1 = time.perf_counter()
+    with _gc_paused():
+        try:
+            with _short_switch_interval():
+                doc = json.loads(text, parse_float=_parse_float)
+        except json.JSONDecodeError as exc:
+            raise MapError(f"{p}: not valid JSON: {exc}") from exc
+        del text
+        t2 = time.perf_counter()
+        try:
+            sm = parse_site_map(doc, str(p), **kwargs)
+            with _short_switch_interval():
+                _free_gradually(doc)
+        finally:
+            doc = None  # not kept alive by a MapError's traceback
+    sm.load_timings_s = {"read": t1 - t0, "json": t2 - t1, **sm.load_timings_s}
+    log.debug("loaded %s in %.2f s (%s)", p, time.perf_counter() - t0,
+              ", ".join(f"{k} {v:.2f} s" for k, v in sm.load_timings_s.items()))
+    return sm
 
 
 def load_maps_dir(folder: str | Path, **kwargs: Any) -> dict[str, SiteMap]:
@@ -400,6 +616,7 @@ def window_polygon(corners_site_m: npt.NDArray[np.float64]) -> Polygon:
 __all__ = [
     "Bitmap",
     "MapError",
+    "MapRepair",
     "SiteMap",
     "box",
     "fill_geometry",

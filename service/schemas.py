@@ -251,6 +251,15 @@ class Origin(BaseModel):
     lat: float = Field(description="Site origin latitude, degrees.")
 
 
+class SiteRepair(BaseModel):
+    """A map feature whose geometry was invalid and was repaired on load."""
+
+    feature: int = Field(description="Index of the feature in the map file's 'features'.")
+    reason: str = Field(description="Why the geometry was invalid (GEOS explain_validity), e.g. 'Self-intersection[x y]' (site frame metres).")
+    area_before_m2: float = Field(description="Area of the invalid geometry as read (buffer(0)), square metres.")
+    area_after_m2: float = Field(description="Area of the repaired geometry (make_valid, polygonal parts), square metres.")
+
+
 class SiteSummary(BaseModel):
     """One loaded site."""
 
@@ -260,6 +269,8 @@ class SiteSummary(BaseModel):
     drive_side: Literal["right", "left"]
     bounds_m: list[float] = Field(description="Bounding box of the drivable area, site frame metres: [min_x, min_y, max_x, max_y].")
     drivable_area_m2: float = Field(description="Drivable area, square metres.")
+    repaired: bool = Field(description="Whether any feature had an invalid geometry (e.g. a self-intersecting ring) that was repaired on load; see 'repairs'.")
+    repairs: list[SiteRepair] = Field(description="The repaired features (empty when none); areas in square metres.")
 
 
 class SitesResponse(BaseModel):

@@ -110,6 +110,14 @@ def test_every_endpoint(server: Server) -> None:
 
 
 def test_batch_of_64(server: Server) -> None:
+    def batch_metrics() -> tuple[int, int, float]:
+        lines = server.http.get("/metrics").text.splitlines()
+        le16 = next(ln for ln in lines if ln.startswith('mmp_inference_batch_agents_bucket{le="16"}'))
+        count = next(ln for ln in lines if ln.startswith("mmp_inference_batch_agents_count"))
+        total = next(ln for ln in lines if ln.startswith("mmp_inference_batch_agents_sum"))
+        return int(le16.split()[-1]), int(count.split()[-1]), float(total.split()[-1])
+
+    le16_0, count_0, sum_0 = batch_metrics()
     agents = _agents(64)
     r = server.post("/predict", body(agents))
     assert r.status_code == 200, r.text
@@ -117,11 +125,9 @@ def test_batch_of_64(server: Server) -> None:
     assert [p["agent_id"] for p in preds] == [a["agent_id"] for a in agents]
     for p in preds:
         assert len(p["modes"]) == 3 and math.isclose(sum(m["probability"] for m in p["modes"]), 1.0, abs_tol=1e-9)
-    # all 64 agents went through one onnxruntime call
-    text = server.http.get("/metrics").text
-    le32 = next(line for line in text.splitlines() if line.startswith('mmp_inference_batch_agents_bucket{le="32"}'))
-    total = next(line for line in text.splitlines() if line.startswith("mmp_inference_batch_agents_count"))
-    assert int(total.split()[-1]) > int(le32.split()[-1])
+    # the 64 agents went through onnxruntime in calls of at most MMP_MAX_BATCH_AGENTS (16 by default), all answered
+    le16, count, total = batch_metrics()
+    assert count - count_0 >= 4 and le16 - le16_0 == count - count_0 and total - sum_0 == 64
 
 
 def test_wgs84(server: Server) -> None:
