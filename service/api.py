@@ -42,7 +42,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import __version__
 from service.errors import Forbidden, ReloadFailed, RequestInvalid, TooLarge, Unauthorized, Unavailable, UnknownSite
-from service.maps import MapError, load_maps_dir
+from service.maps import MapError, load_maps_dir_isolated
 from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from service.metrics import ServiceMetrics
 from service.predictor import Predictor, Resources, load_resources
@@ -90,7 +90,7 @@ class AppState:
         self.metrics.ready.set(0)
 
     async def reload_maps(self, trigger: str) -> dict[str, Any]:
-        """Reload every map of ``MMP_MAPS_DIR`` off the event loop and swap them in at once.
+        """Reload every map of ``MMP_MAPS_DIR`` in a child process (:func:`load_maps_dir_isolated`) and swap them in.
 
         All or nothing: one bad file raises :class:`ReloadFailed` naming it and the maps already loaded keep serving.
         Requests prepared before the swap finish on the maps they started with.
@@ -102,7 +102,7 @@ class AppState:
             t0 = time.perf_counter()
             try:
                 loop = asyncio.get_running_loop()
-                sites = await loop.run_in_executor(self._reload_executor(), load_maps_dir, self.settings.maps_dir)
+                sites = await loop.run_in_executor(self._reload_executor(), load_maps_dir_isolated, self.settings.maps_dir)
                 removed = sorted(set(predictor.sites) - set(sites))
                 if removed and not self.settings.reload_allow_removal:
                     raise MapError(

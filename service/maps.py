@@ -23,11 +23,14 @@ instead of clipping each tile from the whole geometry.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import json
 import logging
 import math
+import pickle
 import re
+import subprocess
 import sys
 import threading
 import time
@@ -608,6 +611,80 @@ def load_maps_dir(folder: str | Path, **kwargs: Any) -> dict[str, SiteMap]:
     return sites
 
 
+# ----------------------------------------------------------------------------- loading in a child process
+
+
+def _payload(sm: SiteMap) -> dict[str, Any]:
+    """A loaded site as plain data (bytes, numbers, strings) for the parent of a loader process."""
+    bm = sm.bitmap
+    return {
+        "site_id": sm.site_id, "name": sm.name, "origin_lon_deg": sm.origin_lon_deg, "origin_lat_deg": sm.origin_lat_deg,
+        "drive_side": sm.drive_side, "bounds_m": sm.bounds_m, "source": sm.source, "warnings": sm.warnings,
+        "repairs": [dataclasses.asdict(r) for r in sm.repairs], "load_timings_s": sm.load_timings_s,
+        "drivable_wkb": shapely.to_wkb(sm.drivable),
+        "tiles_wkb": shapely.to_wkb(np.array(sm._tiles, dtype=object)).tolist() if sm._tiles else [],
+        "bitmap": (bm.mask.tobytes(), bm.mask.shape, bm.x0_m, bm.y_top_m, bm.pixel_size_m),
+    }
+
+
+def _from_payload(p: dict[str, Any]) -> SiteMap:
+    """The :class:`SiteMap` of a :func:`_payload`. The geometry is decoded with shapely's vectorised ``from_wkb``,
+    which releases the GIL, so building a large site here does not stall the threads serving requests."""
+    drivable = shapely.from_wkb(np.array([p["drivable_wkb"]], dtype=object))[0]
+    tiles = list(shapely.from_wkb(np.array(p["tiles_wkb"], dtype=object))) if p["tiles_wkb"] else []
+    raw, shape, x0, y_top, pixel = p["bitmap"]
+    bitmap = Bitmap(mask=np.frombuffer(raw, dtype=np.uint8).reshape(shape), x0_m=x0, y_top_m=y_top, pixel_size_m=pixel)
+    return SiteMap(
+        site_id=p["site_id"], name=p["name"], origin_lon_deg=p["origin_lon_deg"], origin_lat_deg=p["origin_lat_deg"],
+        drive_side=p["drive_side"], projection=SiteProjection(p["origin_lon_deg"], p["origin_lat_deg"]),
+        drivable=drivable, bounds_m=tuple(p["bounds_m"]), bitmap=bitmap, source=p["source"], warnings=p["warnings"],
+        repairs=[MapRepair(**r) for r in p["repairs"]], load_timings_s=p["load_timings_s"],
+        _tiles=tiles, _tile_tree=STRtree(tiles) if tiles else None,
+    )
+
+
+def load_maps_dir_isolated(folder: str | Path, timeout_s: float = 600.0) -> dict[str, SiteMap]:
+    """:func:`load_maps_dir` in a child process (``python -m service.maps FOLDER``), for reloads while serving.
+
+    Parsing and validating a large map is mostly bytecode holding the GIL; in a child process it cannot slow the
+    threads serving requests. The child sends the validated sites back as bytes (geometry as WKB, the bitmap raw),
+    which are decoded here with GIL-releasing calls. Same checks, same :class:`MapError` texts; the child's
+    warnings (map repairs) are logged here. Memory: the child's peak (≈ 15x the largest file while it parses)
+    counts against the container's limit while it runs.
+    """
+    cmd = [sys.executable, "-m", "service.maps", str(folder)]
+    try:
+        done = subprocess.run(cmd, capture_output=True, timeout=timeout_s, check=False)
+    except subprocess.TimeoutExpired:
+        raise MapError(f"{folder}: loading the maps took longer than {timeout_s:g} s") from None
+    if done.returncode != 0:
+        lines = done.stderr.decode("utf-8", "replace").strip().splitlines()
+        if done.returncode == 2 and lines:
+            raise MapError(lines[-1])
+        raise MapError(f"{folder}: the map loader process failed (exit {done.returncode}): {' | '.join(lines[-3:])}")
+    sites = {p["site_id"]: _from_payload(p) for p in pickle.loads(done.stdout)}  # our own child's output
+    for sm in sites.values():
+        for w in sm.warnings:
+            log.warning(w)
+    return sites
+
+
+def _loader_main(argv: list[str]) -> int:
+    """``python -m service.maps FOLDER``: load FOLDER, write the sites' payloads (pickle) to stdout.
+
+    Exit 2 with the :class:`MapError` text as the last stderr line when a file breaks the contract.
+    """
+    logging.disable(logging.CRITICAL)  # the parent logs the warnings it gets back
+    try:
+        sites = load_maps_dir(argv[0])
+    except MapError as exc:
+        print(str(exc).replace("\n", " "), file=sys.stderr)
+        return 2
+    sys.stdout.buffer.write(pickle.dumps([_payload(sm) for sm in sites.values()], protocol=pickle.HIGHEST_PROTOCOL))
+    sys.stdout.buffer.flush()
+    return 0
+
+
 def window_polygon(corners_site_m: npt.NDArray[np.float64]) -> Polygon:
     """A polygon from four site-frame corners (helper for clipping raster windows)."""
     return Polygon(corners_site_m)
@@ -621,8 +698,13 @@ __all__ = [
     "box",
     "fill_geometry",
     "load_maps_dir",
+    "load_maps_dir_isolated",
     "load_site_map",
     "parse_site_map",
     "polygon_rings",
     "render_bitmap",
 ]
+
+
+if __name__ == "__main__":
+    sys.exit(_loader_main(sys.argv[1:]))

@@ -299,3 +299,29 @@ def test_load_restores_the_garbage_collector_and_switch_interval(tmp_path: Path)
         assert not gc.isenabled()  # left as the caller had it
     finally:
         gc.enable()
+
+
+def test_isolated_loader_gives_the_same_sites_and_errors(tmp_path: Path, repo_root: Path) -> None:
+    """Reloads load in a child process; the sites and the error texts are those of the in-process loader."""
+    from service.maps import load_maps_dir_isolated
+
+    here = load_maps_dir(repo_root / "maps")
+    there = load_maps_dir_isolated(repo_root / "maps")
+    assert sorted(here) == sorted(there)
+    for site_id, a in here.items():
+        b = there[site_id]
+        assert (a.name, a.drive_side, a.bounds_m, a.source) == (b.name, b.drive_side, b.bounds_m, b.source)
+        assert shapely.equals_exact(a.drivable, b.drivable, 0.0)
+        assert np.array_equal(a.bitmap.mask, b.bitmap.mask) and a.bitmap.x0_m == b.bitmap.x0_m
+        assert len(a._tiles) == len(b._tiles) and a.summary() == b.summary()
+        window = shapely.box(a.bounds_m[0], a.bounds_m[1], a.bounds_m[0] + 120.0, a.bounds_m[1] + 120.0)
+        assert len(a.tiles_in(window)) == len(b.tiles_in(window))
+        assert bool(b.contains_xy(*a.drivable.representative_point().coords[0]))
+    bad = tmp_path / "maps"
+    bad.mkdir()
+    (bad / "broken.geojson").write_text('{"type": "FeatureCollection"')
+    with pytest.raises(MapError) as inproc:
+        load_maps_dir(bad)
+    with pytest.raises(MapError) as child:
+        load_maps_dir_isolated(bad)
+    assert str(child.value) == str(inproc.value)
