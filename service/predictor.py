@@ -79,8 +79,8 @@ State = Literal["warming_up", "ready", "draining", "stopped", "failed"]
 
 
 # After a request with a body this large (~100 agents), the C heap is trimmed, so the pages its parse, rasters and
-# response freed go back to the OS (measured 2026-12-16, default model, 2 cores: three 256-agent requests left the
-# process at 233 MB resident with the trim, 240 MB without, 214 MB idle). Inference never runs more than
+# response freed go back to the OS (measured 2026-12-16, default model, 2 cores, MMP_MAX_BATCH_AGENTS=64: three
+# 256-agent requests left the process at 233 MB resident with the trim, 240 MB without, 214 MB idle). Inference never runs more than
 # MMP_MAX_BATCH_AGENTS agents at once, which bounds onnxruntime's arena.
 TRIM_AFTER_BODY_BYTES = 64 * 1024
 
