@@ -184,6 +184,19 @@ def probes(url: str, n: int = 20) -> float:
     return round(worst * 1e3, 1)
 
 
+def status_lines(socks: list[socket.socket]) -> dict[str, int]:
+    """How many sockets got each response status line (``closed`` when none came within 2 s)."""
+    out: dict[str, int] = {}
+    for s in socks:
+        s.settimeout(2)
+        try:
+            line = s.recv(64).split(b"\r\n", 1)[0].decode() or "closed"
+        except OSError:
+            line = "closed"
+        out[line] = out.get(line, 0) + 1
+    return out
+
+
 def closed_count(socks: list[socket.socket], wait_s: float) -> int:
     import selectors
 
@@ -246,14 +259,8 @@ def headers(model: Path, maps: Path, conns: int = 100, mib: int = 8) -> dict[str
                     sent_bytes += len(chunk)
                 except OSError:
                     pass
-        statuses: dict[str, int] = {}
+        statuses = status_lines(socks)
         for s in socks:
-            s.settimeout(2)
-            try:
-                head = s.recv(64).split(b"\r\n", 1)[0].decode()
-            except OSError:
-                head = "closed"
-            statuses[head] = statuses.get(head, 0) + 1
             s.close()
         time.sleep(1.0)
         return {"connections": conns, "header_mib_each": mib, "bytes_accepted_by_socket": sent_bytes,
@@ -290,14 +297,7 @@ def tokenless(model: Path, maps: Path, conns: int = 300) -> dict[str, Any]:
                 s.sendall(head + b" " * (1 << 16))
             except OSError:
                 pass
-        statuses: dict[str, int] = {}
-        for s in socks:
-            s.settimeout(2)
-            try:
-                line = s.recv(64).split(b"\r\n", 1)[0].decode()
-            except OSError:
-                line = "closed"
-            statuses[line] = statuses.get(line, 0) + 1
+        statuses = status_lines(socks)
         closed = closed_count(socks, 1.0)
         for s in socks:
             s.close()
