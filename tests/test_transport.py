@@ -313,9 +313,12 @@ def test_reload_never_silently_drops_a_site_and_sighup_at_startup_is_safe(tmp: P
 
         (maps / "bench-7.geojson").rename(tmp / "bench-7.moved")
         proc.send_signal(signal.SIGHUP)
-        time.sleep(1.5)
-        failed = [r for r in (json.loads(x) for x in log.read_text().splitlines() if x.strip())
-                  if r["msg"].startswith("map reload failed")]
+        failed: list[dict[str, Any]] = []
+        deadline = time.monotonic() + 30  # the reload runs in a child process at low priority
+        while not failed and time.monotonic() < deadline:
+            time.sleep(0.2)
+            failed = [r for r in (json.loads(x) for x in log.read_text().splitlines() if x.strip())
+                      if r["msg"].startswith("map reload failed")]
         assert failed and "bench-7" in failed[-1]["error"] and "MMP_RELOAD_ALLOW_REMOVAL" in failed[-1]["error"]
         r = httpx.post(url + "/predict", content=body([road_agent("a", 0.0)], site_id="bench-7"),
                        headers={"content-type": "application/json"})
