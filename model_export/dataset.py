@@ -261,8 +261,12 @@ def build_samples(
     cfg: ExtractConfig | None = None,
     dataset_hash: str = "",
     progress: bool = True,
+    all_in: str | None = None,
 ) -> dict[str, Any]:
-    """Extract, split by site, pre-render, and write ``out_dir/<preset>/``. Returns the meta dict."""
+    """Extract, split by site, pre-render, and write ``out_dir/<preset>/``. Returns the meta dict.
+
+    ``all_in`` (a split name) puts every site in that split instead: a held-out evaluation set.
+    """
     spec = get_preset(preset)
     cfg = cfg or ExtractConfig(history_steps=spec.history_steps, step_s=spec.history_step_s)
     sites = load_maps_dir(maps_dir)
@@ -270,7 +274,9 @@ def build_samples(
     unknown = sorted(set(raw.site_ids) - set(sites))
     if unknown:
         raise ValueError(f"tracks name sites without a map in {maps_dir}: {unknown}")
-    splits = split_sites(list(sites), seed)
+    if all_in is not None and all_in not in SPLITS:
+        raise ValueError(f"all_in {all_in!r} is not one of {SPLITS}")
+    splits = {k: (sorted(sites) if k == all_in else []) for k in SPLITS} if all_in else split_sites(list(sites), seed)
     folder = out_dir / spec.name
     folder.mkdir(parents=True, exist_ok=True)
     site_arr = np.asarray(raw.site_ids)

@@ -1,0 +1,119 @@
+"""``python -m model_export.realgeom``: a real-geometry evaluation set — simulated driving on real mine maps.
+
+The generated test split measures the model on the generator's own geometry. This set measures transfer to real
+geometry: the maps are real (a drone-survey mask converted with ``python -m model_export.mapimport mask``), the
+road network is read from them (:mod:`model_export.world.from_map`), and the generator's drivers drive on it. It
+is never used for training: every site goes to the ``test`` split, so ``python -m model_export.evaluate --data
+OUT`` reports on it directly.
+
+    python -m model_export.mapimport mask ../shared/real-maps/jiangtong-drivable-mask.png --out /tmp/jt \\
+        --site-id jiangtong --pixel-size-m 0.15 --corner=-2269.8,1103.025 --crs local --origin 117.70,29.00
+    python -m model_export.realgeom --maps /tmp/jt --out data/real-jiangtong --duration-s 900 --vehicles 16
+    python -m model_export.evaluate --data data/real-jiangtong --model mtp_m5=models/default.onnx --out reports/real-jiangtong
+
+Writes ``OUT/maps/`` (copies of the maps), ``OUT/tracks.parquet``, ``OUT/samples/<preset>/`` (all in ``test``),
+``OUT/networks/<site_id>.png`` (the road network read from each map, with the tracks) and ``OUT/manifest.json``.
+A real mask without a redistribution licence must stay out of the repository: write OUT outside it or under
+``data/`` (ignored by git).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from model_export.dataset import ExtractConfig, build_samples, content_hash
+from service.maps import load_maps_dir, render_bitmap
+from service.raster import DEFAULT_PRESET
+
+VERSION = "1"
+
+
+def render_network_png(site: Any, tracks: dict[str, np.ndarray] | None, path: Path, px_m: float = 2.0) -> None:
+    """The drivable area (grey), the network's centre lines (blue), nodes by kind, and tracks (red)."""
+    net = site.network
+    bm = render_bitmap(net.drivable, px_m, margin_m=10.0)
+    img = cv2.cvtColor(bm.mask // 2, cv2.COLOR_GRAY2BGR)
+
+    def px(xy: np.ndarray) -> np.ndarray:
+        return np.stack([(xy[:, 0] - bm.x0_m) / px_m, (bm.y_top_m - xy[:, 1]) / px_m], axis=1).astype(np.int32)
+
+    for e in net.edges.values():
+        cv2.polylines(img, [px(e.centerline_m)], False, (255, 160, 0), 1, cv2.LINE_AA)
+    if tracks is not None:
+        for tid in np.unique(tracks["track_id"]):
+            m = tracks["track_id"] == tid
+            cv2.polylines(img, [px(np.stack([tracks["x"][m], tracks["y"][m]], axis=1))], False, (0, 0, 255), 1)
+    colour = {"junction": (0, 200, 255), "road_end": (160, 160, 160), "load_pad": (0, 255, 0),
+              "dump_pad": (0, 0, 255), "crusher": (0, 0, 200), "pit_exit": (255, 0, 255), "roundabout": (255, 255, 0)}
+    for n in net.nodes.values():
+        cv2.circle(img, tuple(int(v) for v in px(np.array([n.xy_m]))[0]), 4, colour[n.kind], -1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), img)
+
+
+def build(maps: Path, out: Path, *, duration_s: float = 900.0, n_vehicles: int = 16, seed: int = 0,
+          preset: str = DEFAULT_PRESET, progress: bool = True) -> dict[str, Any]:
+    """Simulate driving on every map of ``maps`` and cut an all-``test`` sample set; returns the manifest."""
+    from tqdm import tqdm
+
+    from model_export.world.driving import simulate_site
+    from model_export.world.from_map import network_summary, site_from_map
+    from model_export.world.tracks_io import read_tracks, write_tracks
+
+    t0 = time.perf_counter()
+    sites = load_maps_dir(maps)
+    maps_out = out / "maps"
+    maps_out.mkdir(parents=True, exist_ok=True)
+    parts, networks = [], {}
+    for k, (sid, sm) in enumerate(tqdm(sorted(sites.items()), desc="networks + driving", unit="site",
+                                       disable=not progress)):
+        shutil.copyfile(sm.source, maps_out / f"{sid}.geojson")
+        site = site_from_map(sm, seed=seed + k)
+        networks[sid] = network_summary(site.network)
+        cols = simulate_site(site, seed=seed + k, duration_s=duration_s, n_vehicles=n_vehicles)
+        render_network_png(site, cols, out / "networks" / f"{sid}.png")
+        parts.append(cols)
+    tracks = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    tracks_path = out / "tracks.parquet"
+    write_tracks(tracks, tracks_path)
+    loaded = load_maps_dir(maps_out)
+    cols_read = read_tracks(tracks_path, projections={k: v.projection for k, v in loaded.items()})
+    files = sorted(maps_out.glob("*.geojson"))
+    dataset_hash = content_hash([tracks_path, *files], {"realgeom": VERSION, "seed": seed})
+    meta = build_samples(cols_read, maps_out, out / "samples", preset=preset, seed=seed, cfg=ExtractConfig(),
+                         dataset_hash=dataset_hash, progress=progress, all_in="test")
+    manifest = {"kind": "real-geometry evaluation set", "version": VERSION, "seed": seed, "duration_s": duration_s,
+                "vehicles_per_site": n_vehicles, "sites": sorted(sites), "networks": networks,
+                "track_rows": int(len(tracks["t"])), "content_hash": dataset_hash, "counts": meta["counts"],
+                "samples": {preset: f"samples/{preset}"}, "build_seconds": round(time.perf_counter() - t0, 1)}
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return manifest
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m model_export.realgeom", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--maps", required=True, type=Path, help="folder of real site maps (the map contract)")
+    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--duration-s", type=float, default=900.0, help="simulated seconds per site")
+    ap.add_argument("--vehicles", type=int, default=16, help="vehicles per site")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--preset", default=DEFAULT_PRESET)
+    args = ap.parse_args(argv)
+    m = build(args.maps, args.out, duration_s=args.duration_s, n_vehicles=args.vehicles, seed=args.seed,
+              preset=args.preset)
+    print(json.dumps({k: m[k] for k in ("sites", "networks", "counts", "build_seconds")}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,67 @@
+"""Driving on any map: the road network read from a drivable area, and the real-geometry evaluation set."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+from shapely.geometry import LineString, Point
+
+from model_export.world.driving import simulate_site
+from model_export.world.from_map import network_from_drivable, site_from_map
+from service.maps import load_site_map
+
+pytestmark = pytest.mark.slow
+
+
+def _y_junction_with_pads() -> shapely.Geometry:
+    """A 20 m road from the west edge forking (a wedge Y) into two roads that end on 80 m pads."""
+    stem = LineString([(0, 0), (300, 0)]).buffer(10.0, cap_style="flat")
+    north = LineString([(300, 0), (550, 150)]).buffer(9.0)
+    south = LineString([(300, 0), (550, -150)]).buffer(9.0)
+    pads = [Point(560, 160).buffer(40.0), Point(560, -160).buffer(40.0)]
+    return shapely.unary_union([stem, north, south, *pads])
+
+
+def test_network_of_a_y_junction() -> None:
+    net = network_from_drivable(_y_junction_with_pads(), seed=0)
+    kinds = sorted(n.kind for n in net.nodes.values())
+    assert kinds.count("junction") == 1
+    assert sorted(k for k in kinds if k.endswith("pad")) == ["dump_pad", "load_pad"]
+    assert kinds.count("pit_exit") == 1  # the stem's end at the west edge of the map
+    junction = next(n for n in net.nodes.values() if n.kind == "junction")
+    assert abs(junction.xy_m[0] - 300.0) < 25.0 and abs(junction.xy_m[1]) < 10.0
+    assert len(net.edges) == 3
+    for e in net.edges.values():  # centre lines stay on the road, with the road's half width
+        assert shapely.contains_xy(net.drivable, e.centerline_m[:, 0], e.centerline_m[:, 1]).all()
+        assert 6.0 < float(np.median(e.half_width_left_m)) < 45.0
+    stem = next(e for e in net.edges.values() if {net.nodes[e.a].kind, net.nodes[e.b].kind} == {"junction", "pit_exit"})
+    assert float(np.median(stem.half_width_left_m)) == pytest.approx(10.0, abs=1.5) and stem.lanes == 2
+
+
+def test_vehicles_drive_on_an_imported_map(tmp_path: Path, repo_root: Path) -> None:
+    sm = load_site_map(repo_root / "maps" / "demo-pit.geojson")
+    site = site_from_map(sm, seed=0)
+    cols = simulate_site(site, seed=0, duration_s=60.0, n_vehicles=4, position_noise=False)
+    assert len(np.unique(cols["track_id"])) == 4 and len(cols["t"]) > 1000
+    inside = shapely.contains_xy(sm.drivable.buffer(0.5), cols["x_true"], cols["y_true"])
+    assert inside.mean() > 0.99
+    assert np.nanmax(cols["speed"]) > 3.0  # they move
+
+
+def test_real_geometry_set_is_all_test(tmp_path: Path, repo_root: Path) -> None:
+    from model_export.realgeom import build
+
+    maps = tmp_path / "maps-in"
+    maps.mkdir()
+    shutil.copy(repo_root / "maps" / "demo-pit.geojson", maps)
+    m = build(maps, tmp_path / "real", duration_s=60.0, n_vehicles=4, progress=False)
+    assert m["counts"]["test"]["samples"] > 0 and m["counts"]["train"]["samples"] == 0
+    assert m["counts"]["val"]["samples"] == 0 and m["sites"] == ["demo-pit"]
+    assert (tmp_path / "real" / "networks" / "demo-pit.png").stat().st_size > 1000
+    meta = json.loads((tmp_path / "real" / "samples" / "cpu96" / "meta.json").read_text())
+    assert meta["sites"]["test"] == ["demo-pit"]
