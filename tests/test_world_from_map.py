@@ -65,3 +65,16 @@ def test_real_geometry_set_is_all_test(tmp_path: Path, repo_root: Path) -> None:
     assert (tmp_path / "real" / "networks" / "demo-pit.png").stat().st_size > 1000
     meta = json.loads((tmp_path / "real" / "samples" / "cpu96" / "meta.json").read_text())
     assert meta["sites"]["test"] == ["demo-pit"]
+
+
+def test_geometry_stats_known_answers() -> None:
+    from shapely.geometry import box
+
+    from model_export.world.geometry_stats import geometry_stats
+
+    road = geometry_stats(box(0, 0, 1000, 30), with_network=False)
+    assert road["road_width_m"]["median"] == pytest.approx(30.0, abs=1.5)
+    assert road["area_over_15m_from_edge"] < 0.03  # only the centre line, within the half-pixel bias
+    pad = geometry_stats(box(0, 0, 200, 200))
+    assert pad["area_over_30m_from_edge"] == pytest.approx(140 * 140 / 200**2, abs=0.02)  # the inner 140 m square
+    assert pad["area_over_15m_from_edge"] == pytest.approx(170 * 170 / 200**2, abs=0.02)
