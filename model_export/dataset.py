@@ -27,6 +27,7 @@ import argparse
 import hashlib
 import json
 import math
+import zlib
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -36,6 +37,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from model_export.feeds import FeedMix, degrade
 from model_export.samples import MANOEUVRES, SPLITS, VEHICLE_TYPES
 from service.geometry import site_to_agent
 from service.history import HistoryError, resample
@@ -59,6 +61,9 @@ class ExtractConfig:
     max_gap_s: float = 2.0
     #: Samples whose track is this old or older get a full history; younger ones a short one.
     min_history_states: int = 1
+    #: The share of histories degraded as a fleet feed sends them, and how (:mod:`model_export.feeds`).
+    feeds: FeedMix = field(default_factory=FeedMix)
+    feed_seed: int = 0
 
 
 @dataclass
@@ -119,7 +124,7 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
     hist_span = (k - 1) * step
     out: dict[str, list[Any]] = {key: [] for key in (
         "state", "history", "history_len", "pose", "future", "future_site", "track_id", "t", "vehicle",
-        "length_m", "width_m", "manoeuvre")}
+        "length_m", "width_m", "manoeuvre", "degraded")}
     site_ids: list[str] = []
     skipped: Counter[str] = Counter()
     vt_index = {v: i for i, v in enumerate(VEHICLE_TYPES)}
@@ -139,6 +144,7 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
         length, width = float(cols["length"][idx[0]]), float(cols["width"][idx[0]])
         site_id = str(np.asarray(cols["site_id"])[idx[0]])
         track_id = int(np.asarray(cols["track_id"])[idx[0]])
+        feed_rng = np.random.default_rng([cfg.feed_seed, zlib.crc32(site_id.encode()), track_id & 0x7FFFFFFF])
         t_end = t[-1] - h_steps * step
         # sample times on a stride grid from the track's first state
         n_s = int(math.floor((t_end - t[0]) / cfg.stride_s + 1e-6)) + 1 if t_end >= t[0] else 0
@@ -152,8 +158,12 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
                 break
             i_old = int(np.searchsorted(t, ts - hist_span - 1e-6))
             sl = slice(i_old, i_new + 1)
+            hist_cols = (t[sl], x[sl], y[sl], hd[sl], sp[sl], ac[sl], yr[sl])
+            degraded = cfg.feeds.share > 0 and feed_rng.random() < cfg.feeds.share
+            if degraded:
+                hist_cols = degrade(*hist_cols, feed_rng, cfg.feeds, max_gap_s=cfg.max_gap_s)
             try:
-                rh = resample(t[sl], x[sl], y[sl], hd[sl], sp[sl], ac[sl], yr[sl], steps=k, step_s=step, max_gap_s=cfg.max_gap_s)
+                rh = resample(*hist_cols, steps=k, step_s=step, max_gap_s=cfg.max_gap_s)
             except HistoryError:
                 skipped["bad_history"] += 1
                 continue
@@ -185,10 +195,12 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
             out["length_m"].append(length)
             out["width_m"].append(width)
             out["manoeuvre"].append(MANOEUVRES.index(classify_manoeuvre(fut_agent, fsp)))
+            out["degraded"].append(degraded)
             site_ids.append(site_id)
     dtypes = {"state": np.float32, "history": np.float32, "history_len": np.int16, "pose": np.float64,
               "future": np.float32, "future_site": np.float64, "track_id": np.int32, "t": np.float64,
-              "vehicle": np.int8, "length_m": np.float32, "width_m": np.float32, "manoeuvre": np.int8}
+              "vehicle": np.int8, "length_m": np.float32, "width_m": np.float32, "manoeuvre": np.int8,
+              "degraded": np.bool_}
     shapes = {"state": (0, 3), "history": (0, k, 7), "pose": (0, 3), "future": (0, h_steps, 2), "future_site": (0, h_steps, 2)}
     arrays: dict[str, npt.NDArray[Any]] = {}
     for key, vals in out.items():
@@ -318,6 +330,7 @@ def summarise_counts(raw: RawSamples) -> dict[str, Any]:
         "per_vehicle": {v: int(np.sum(a["vehicle"] == i)) for i, v in enumerate(VEHICLE_TYPES)},
         "per_manoeuvre": {m: int(np.sum(a["manoeuvre"] == i)) for i, m in enumerate(MANOEUVRES)},
         "short_history": int(np.sum(a["history_len"] < a["history"].shape[1])) if len(raw) else 0,
+        "degraded_feed": int(np.sum(a["degraded"])) if "degraded" in a and len(raw) else 0,
         "sites": len(set(raw.site_ids)),
     }
 
@@ -330,6 +343,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--preset", default=DEFAULT_PRESET)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--stride-s", type=float, default=1.0, help="seconds between samples of a track")
+    ap.add_argument("--degraded-share", type=float, default=0.0,
+                    help="share of histories degraded as a fleet feed sends them (model_export/feeds.py); 0 = clean")
     args = ap.parse_args(argv)
     from model_export.world.tracks_io import read_tracks
 
@@ -338,7 +353,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     cols = read_tracks(Path(args.tracks), projections={k: v.projection for k, v in sites.items()})
     h = content_hash([Path(args.tracks), *sorted(maps_dir.glob("*.geojson"))])
     meta = build_samples(cols, maps_dir, Path(args.out), preset=args.preset, seed=args.seed,
-                         cfg=ExtractConfig(stride_s=args.stride_s), dataset_hash=h)
+                         cfg=ExtractConfig(stride_s=args.stride_s, feeds=FeedMix(share=args.degraded_share),
+                                           feed_seed=args.seed), dataset_hash=h)
     print(json.dumps(meta["counts"], indent=2))
     return 0
 

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from model_export.dataset import ExtractConfig, build_samples, content_hash
+from model_export.feeds import FeedMix
 from service.raster import DEFAULT_PRESET
 
 GENERATOR_VERSION = "1"
@@ -50,6 +51,7 @@ def generate(
     report: bool = True,
     site_size_m: tuple[float, float] | None = None,
     progress: bool = True,
+    degraded_share: float = 0.0,
 ) -> dict[str, Any]:
     """Build the whole dataset; returns the manifest."""
     from tqdm import tqdm
@@ -98,9 +100,13 @@ def generate(
     loaded = load_maps_dir(maps_dir)
     cols_read = read_tracks(tracks_path, projections={k: v.projection for k, v in loaded.items()})
     map_files = sorted(maps_dir.glob("*.geojson"))
-    dataset_hash = content_hash([tracks_path, *map_files], {"generator": GENERATOR_VERSION, "seed": seed})
+    extra: dict[str, Any] = {"generator": GENERATOR_VERSION, "seed": seed}
+    if degraded_share:
+        extra["degraded_share"] = degraded_share
+    dataset_hash = content_hash([tracks_path, *map_files], extra)
     meta = build_samples(cols_read, maps_dir, out / "samples", preset=preset, seed=seed,
-                         cfg=ExtractConfig(), dataset_hash=dataset_hash, progress=progress)
+                         cfg=ExtractConfig(feeds=FeedMix(share=degraded_share), feed_seed=seed),
+                         dataset_hash=dataset_hash, progress=progress)
     manifest = {
         "generator_version": GENERATOR_VERSION,
         "seed": seed,
@@ -137,6 +143,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--preset", default=DEFAULT_PRESET, help="raster preset to pre-render")
     ap.add_argument("--csv", action="store_true", help="write tracks as CSV instead of Parquet")
     ap.add_argument("--no-report", action="store_true")
+    ap.add_argument("--degraded-share", type=float, default=0.0,
+                    help="share of sample histories degraded as a fleet feed sends them (model_export/feeds.py)")
     ap.add_argument("--small", action="store_true", help="tiny dataset for tests: 3 small sites, 60 s, 4 vehicles")
     args = ap.parse_args(argv)
     kw: dict[str, Any] = {}
@@ -144,7 +152,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.sites, args.duration_s, args.vehicles = 3, 60.0, 4
         kw["site_size_m"] = (900.0, 750.0)
     m = generate(args.out, n_sites=args.sites, seed=args.seed, duration_s=args.duration_s, n_vehicles=args.vehicles,
-                 preset=args.preset, csv=args.csv, report=not args.no_report, **kw)
+                 preset=args.preset, csv=args.csv, report=not args.no_report, degraded_share=args.degraded_share, **kw)
     print(json.dumps({"counts": m["counts"], "build_seconds": m["build_seconds"], "content_hash": m["content_hash"]}, indent=2))
     return 0
 
