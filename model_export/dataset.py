@@ -208,12 +208,25 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
     return RawSamples(arrays, site_ids, skipped)
 
 
-def split_sites(site_ids: Sequence[str], seed: int, fractions: tuple[float, float, float] = (0.70, 0.15, 0.15)) -> dict[str, list[str]]:
+def split_sites(site_ids: Sequence[str], seed: int, fractions: tuple[float, float, float] = (0.70, 0.15, 0.15),
+                strata: dict[str, str] | None = None) -> dict[str, list[str]]:
     """Assign whole sites to train / val / test, deterministic by ``seed``.
 
-    With ≥ 3 sites each split gets at least one; the shares follow ``fractions`` of the site count.
+    With ≥ 3 sites each split gets at least one; the shares follow ``fractions`` of the site count. With
+    ``strata`` (site id → stratum, e.g. drive side and site style), each stratum is split on its own with the
+    same fractions, so every split holds every kind of site that has at least three of its kind.
     """
     sites = sorted(set(site_ids))
+    if strata:
+        groups: dict[str, list[str]] = {}
+        for sid in sites:
+            groups.setdefault(strata.get(sid, ""), []).append(sid)
+        out: dict[str, list[str]] = {k: [] for k in SPLITS}
+        for k, name in enumerate(sorted(groups)):
+            part = split_sites(groups[name], seed + 7919 * k, fractions)
+            for split in SPLITS:
+                out[split].extend(part[split])
+        return {k: sorted(v) for k, v in out.items()}
     rng = np.random.default_rng(seed)
     order = [sites[i] for i in rng.permutation(len(sites))]
     n = len(order)
@@ -274,10 +287,12 @@ def build_samples(
     dataset_hash: str = "",
     progress: bool = True,
     all_in: str | None = None,
+    stratify: bool = True,
 ) -> dict[str, Any]:
     """Extract, split by site, pre-render, and write ``out_dir/<preset>/``. Returns the meta dict.
 
-    ``all_in`` (a split name) puts every site in that split instead: a held-out evaluation set.
+    ``all_in`` (a split name) puts every site in that split instead: a held-out evaluation set. ``stratify``
+    splits each drive side on its own (:func:`split_sites`), so validation and test hold left-hand sites too.
     """
     spec = get_preset(preset)
     cfg = cfg or ExtractConfig(history_steps=spec.history_steps, step_s=spec.history_step_s)
@@ -288,7 +303,11 @@ def build_samples(
         raise ValueError(f"tracks name sites without a map in {maps_dir}: {unknown}")
     if all_in is not None and all_in not in SPLITS:
         raise ValueError(f"all_in {all_in!r} is not one of {SPLITS}")
-    splits = {k: (sorted(sites) if k == all_in else []) for k in SPLITS} if all_in else split_sites(list(sites), seed)
+    if all_in:
+        splits = {k: (sorted(sites) if k == all_in else []) for k in SPLITS}
+    else:
+        strata: dict[str, str] | None = {sid: str(sm.drive_side) for sid, sm in sites.items()} if stratify else None
+        splits = split_sites(list(sites), seed, strata=strata)
     folder = out_dir / spec.name
     folder.mkdir(parents=True, exist_ok=True)
     site_arr = np.asarray(raw.site_ids)

@@ -29,7 +29,7 @@ from model_export.dataset import ExtractConfig, build_samples, content_hash
 from model_export.feeds import FeedMix
 from service.raster import DEFAULT_PRESET
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"  # 2: sites split by drive side (stratified)
 
 
 def site_ids(n: int, seed: int) -> list[tuple[str, int]]:
@@ -37,6 +37,31 @@ def site_ids(n: int, seed: int) -> list[tuple[str, int]]:
     ss = np.random.SeedSequence(seed)
     seeds = [int(s.generate_state(1)[0]) for s in ss.spawn(n)]
     return [(f"pit-{seed:03d}-{i:03d}", s) for i, s in enumerate(seeds)]
+
+
+def site_job(sid: str, sseed: int, duration_s: float, n_vehicles: int, site_size_m: tuple[float, float] | None,
+             maps_dir: Path, png_dir: Path) -> tuple[Any, dict[str, np.ndarray]]:
+    """One site, start to end: layout (retrying derived seeds), its map and picture, its simulated tracks.
+
+    A pure function of its arguments (the site's seed comes from ``(seed, site index)`` via :func:`site_ids`),
+    so sites can be fanned out to processes here, or to a Ray task or a Kubernetes Job array per site.
+    """
+    from model_export.world.driving import simulate_site
+    from model_export.world.sites import generate_site, render_site_png, write_site_geojson
+
+    site = None
+    for attempt in range(5):  # the odd seed yields no valid layout: derive the next one, deterministically
+        try:
+            site = generate_site(sid, sseed + attempt, size_m=site_size_m) if site_size_m else generate_site(sid, sseed + attempt)
+            break
+        except RuntimeError:
+            continue
+    if site is None:
+        raise RuntimeError(f"{sid}: no valid site layout from seeds {sseed}..{sseed + 4}")
+    sseed += attempt
+    write_site_geojson(site, maps_dir / f"{sid}.geojson")
+    render_site_png(site, png_dir / f"{sid}.png")
+    return site, simulate_site(site, seed=sseed, duration_s=duration_s, n_vehicles=n_vehicles)
 
 
 def generate(
@@ -52,12 +77,11 @@ def generate(
     site_size_m: tuple[float, float] | None = None,
     progress: bool = True,
     degraded_share: float = 0.0,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Build the whole dataset; returns the manifest."""
     from tqdm import tqdm
 
-    from model_export.world.driving import simulate_site
-    from model_export.world.sites import generate_site, render_site_png, write_site_geojson
     from model_export.world.tracks_io import read_tracks, write_tracks
 
     t_start = time.perf_counter()
@@ -66,24 +90,25 @@ def generate(
     maps_dir.mkdir(exist_ok=True)
     png_dir = out / "sites"
     png_dir.mkdir(exist_ok=True)
+    jobs = [(sid, sseed, duration_s, n_vehicles, site_size_m, maps_dir, png_dir) for sid, sseed in site_ids(n_sites, seed)]
     parts: list[dict[str, np.ndarray]] = []
     sites = []
-    for sid, sseed in tqdm(site_ids(n_sites, seed), desc="sites + driving", unit="site", disable=not progress):
-        site = None
-        for attempt in range(5):  # the odd seed yields no valid layout: derive the next one, deterministically
-            try:
-                site = generate_site(sid, sseed + attempt, size_m=site_size_m) if site_size_m else generate_site(sid, sseed + attempt)
-                break
-            except RuntimeError as exc:
-                tqdm.write(f"{sid}: {exc}; retrying with seed {sseed + attempt + 1}")
-        if site is None:
-            raise RuntimeError(f"{sid}: no valid site layout from seeds {sseed}..{sseed + 4}")
-        sseed += attempt
-        write_site_geojson(site, maps_dir / f"{sid}.geojson")
-        render_site_png(site, png_dir / f"{sid}.png")
-        cols = simulate_site(site, seed=sseed, duration_s=duration_s, n_vehicles=n_vehicles)
-        parts.append(cols)
-        sites.append(site)
+    if workers <= 1:
+        done = (site_job(*j) for j in jobs)
+        for site, cols in tqdm(done, total=len(jobs), desc="sites + driving", unit="site", disable=not progress):
+            sites.append(site)
+            parts.append(cols)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        # spawn: no state shared with the parent; each site is a pure function of (seed, site index) either way
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            results = pool.map(site_job, *zip(*jobs))  # in site order, whatever finishes first
+            for site, cols in tqdm(results, total=len(jobs), desc=f"sites + driving ({workers} workers)", unit="site",
+                                   disable=not progress):
+                sites.append(site)
+                parts.append(cols)
     keys = list(parts[0])
     tracks = {k: np.concatenate([p[k] for p in parts]) for k in keys}
     tracks_path = out / ("tracks.csv" if csv else "tracks.parquet")
@@ -143,6 +168,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--preset", default=DEFAULT_PRESET, help="raster preset to pre-render")
     ap.add_argument("--csv", action="store_true", help="write tracks as CSV instead of Parquet")
     ap.add_argument("--no-report", action="store_true")
+    ap.add_argument("--workers", type=int, default=1, help="processes for the per-site work (same result for any count)")
     ap.add_argument("--degraded-share", type=float, default=0.0,
                     help="share of sample histories degraded as a fleet feed sends them (model_export/feeds.py)")
     ap.add_argument("--small", action="store_true", help="tiny dataset for tests: 3 small sites, 60 s, 4 vehicles")
@@ -152,7 +178,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.sites, args.duration_s, args.vehicles = 3, 60.0, 4
         kw["site_size_m"] = (900.0, 750.0)
     m = generate(args.out, n_sites=args.sites, seed=args.seed, duration_s=args.duration_s, n_vehicles=args.vehicles,
-                 preset=args.preset, csv=args.csv, report=not args.no_report, degraded_share=args.degraded_share, **kw)
+                 preset=args.preset, csv=args.csv, report=not args.no_report, degraded_share=args.degraded_share, workers=args.workers, **kw)
     print(json.dumps({"counts": m["counts"], "build_seconds": m["build_seconds"], "content_hash": m["content_hash"]}, indent=2))
     return 0
 

@@ -96,3 +96,14 @@ def test_build_refuses_tracks_without_map(tmp_path: Path) -> None:
     write_map(maps, map_doc([box(-200, -10, 200, 10)], site_id="a"))
     with pytest.raises(ValueError, match=r"sites without a map .*\['zz'\]"):
         build_samples(_straight_track("zz", 1, 100), maps, tmp_path / "s", progress=False)
+
+
+def test_split_is_stratified_by_drive_side() -> None:
+    ids = [f"s{i:02d}" for i in range(30)]
+    strata = {sid: ("left" if i % 5 == 0 else "right") for i, sid in enumerate(ids)}  # 6 left, 24 right
+    parts = split_sites(ids, seed=0, strata=strata)
+    assert sorted(sum(parts.values(), [])) == ids
+    for split in ("train", "val", "test"):
+        assert any(strata[s] == "left" for s in parts[split]), split  # every split has left-hand sites
+    assert split_sites(ids, seed=0, strata=strata) == parts
+

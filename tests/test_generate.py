@@ -35,8 +35,9 @@ def test_layout_and_manifest(small: tuple[Path, dict]) -> None:
 def test_deterministic_by_seed(small: tuple[Path, dict], tmp_path: Path) -> None:
     _, m = small
     again = generate(tmp_path / "b", n_sites=3, seed=7, duration_s=40.0, n_vehicles=3, site_size_m=(900.0, 750.0),
-                     progress=False, report=False)
+                     progress=False, report=False, workers=2)  # per-site work in two processes: the same content
     assert again["content_hash"] == m["content_hash"]
+    assert again["counts"] == m["counts"] and again["splits"] == m["splits"]
     other = generate(tmp_path / "c", n_sites=3, seed=8, duration_s=40.0, n_vehicles=3, site_size_m=(900.0, 750.0),
                      progress=False, report=False)
     assert other["content_hash"] != m["content_hash"]
