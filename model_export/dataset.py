@@ -160,8 +160,10 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
             sl = slice(i_old, i_new + 1)
             hist_cols = (t[sl], x[sl], y[sl], hd[sl], sp[sl], ac[sl], yr[sl])
             degraded = cfg.feeds.share > 0 and feed_rng.random() < cfg.feeds.share
-            if degraded:
-                hist_cols = degrade(*hist_cols, feed_rng, cfg.feeds, max_gap_s=cfg.max_gap_s)
+            if degraded:  # a sparse feed needs one update period more of raw track to cover the history
+                wide = slice(int(np.searchsorted(t, ts - hist_span - 1.0 - 1e-6)), i_new + 1)
+                hist_cols = degrade(t[wide], x[wide], y[wide], hd[wide], sp[wide], ac[wide], yr[wide], feed_rng,
+                                    cfg.feeds, max_gap_s=cfg.max_gap_s)
             try:
                 rh = resample(*hist_cols, steps=k, step_s=step, max_gap_s=cfg.max_gap_s)
             except HistoryError:

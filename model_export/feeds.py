@@ -10,8 +10,8 @@ and derivation (:func:`service.history.resample`), exactly as a request would:
 - **Position**: white GNSS noise of σ drawn per sample in ``pos_sigma_m`` (0.3-2 m), plus an occasional jump
   (``p_jump`` per update, 3-10 m).
 - **Heading**: the GNSS course (from Doppler velocity): the true heading plus noise of
-  σ = ``heading_sigma_rad`` + ``gnss_speed_sigma_mps`` / speed, capped at ``max_heading_sigma_rad``: 0.02 rad
-  at driving speed, poor at walking pace and standstill.
+  σ = ``heading_sigma_rad`` + ``course_velocity_sigma_mps`` / speed, capped at ``max_heading_sigma_rad``:
+  about 0.02 rad at driving speed, poor at walking pace and standstill.
 - **Speed**: from the CAN bus (σ ``can_speed_sigma_mps``) or from GNSS (σ ``gnss_speed_sigma_mps``), half each.
 - **Accel and yaw rate**: absent (derived by the resampler) with ``p_no_derivatives``.
 
@@ -41,7 +41,8 @@ class FeedMix:
     pos_sigma_m: tuple[float, float] = (0.3, 2.0)
     p_jump: float = 0.02
     jump_m: tuple[float, float] = (3.0, 10.0)
-    heading_sigma_rad: float = 0.02
+    heading_sigma_rad: float = 0.015
+    course_velocity_sigma_mps: float = 0.05  # Doppler velocity noise behind the course
     max_heading_sigma_rad: float = 0.3
     can_speed_sigma_mps: float = 0.05
     gnss_speed_sigma_mps: float = 0.2
@@ -87,7 +88,7 @@ def degrade(t: FloatArray, x: FloatArray, y: FloatArray, heading: FloatArray, sp
         ys[jumps] += r * np.sin(ang)
     sp_true = np.interp(ts, t, speed)
     hd_true = np.interp(ts, t, np.unwrap(heading))
-    hd_sigma = mix.heading_sigma_rad + mix.gnss_speed_sigma_mps / np.maximum(sp_true, 0.05)
+    hd_sigma = mix.heading_sigma_rad + mix.course_velocity_sigma_mps / np.maximum(sp_true, 0.05)
     hs = hd_true + rng.normal(0.0, 1.0, len(ts)) * np.minimum(hd_sigma, mix.max_heading_sigma_rad)
     hs = (hs + math.pi) % (2.0 * math.pi) - math.pi
     sp_sigma = mix.can_speed_sigma_mps if rng.random() < 0.5 else mix.gnss_speed_sigma_mps

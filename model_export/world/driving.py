@@ -108,6 +108,7 @@ class _Piece:
     cap: FloatArray
     task: npt.NDArray[np.int8]
     stops: list[tuple[int, float]] = field(default_factory=list)  # (local index, dwell s)
+    decision: bool = False  # a junction, roundabout or pad: where moods other than cruising happen
 
 
 @dataclass
@@ -497,7 +498,7 @@ def _build_plan(
                 task = "loaded"
             elif is_truck and node0.kind in ("dump_pad", "crusher"):
                 task = "empty"
-            pieces.append(_Piece(pts[di:], cap, np.full(len(cap), code[task], np.int8)))
+            pieces.append(_Piece(pts[di:], cap, np.full(len(cap), code[task], np.int8), decision=True))
             pieces[-1].stops.append((0, float(rng.uniform(0.0, 6.0))))
             on_pad = True
     if is_truck and task == "none":
@@ -538,7 +539,7 @@ def _build_plan(
                     pieces.append(road)
                     total += len(road.pts) * _DS_M
                 cap = np.full(len(tr), drv.v_des)
-                tp = _Piece(tr, cap, np.full(len(tr), tc, np.int8))
+                tp = _Piece(tr, cap, np.full(len(tr), tc, np.int8), decision=len(sm.adj[nxt]) >= 3 or node.kind == "roundabout")
                 if deg >= 3 or node.kind == "roundabout":
                     h_in = _tangents(tr[:3])[0]
                     h_out = _tangents(tr[-3:])[-1]
@@ -582,7 +583,7 @@ def _build_plan(
                     new_task = "empty"
             tcodes = np.full(len(pts), tc, np.int8)
             tcodes[di:] = code[new_task]
-            lp = _Piece(pts, np.full(len(pts), drv.v_des), tcodes)
+            lp = _Piece(pts, np.full(len(pts), drv.v_des), tcodes, decision=True)
             p_dwell = 0.75 if is_truck else 0.3
             if rng.random() < p_dwell:
                 lp.stops.append((di, float(rng.uniform(3.0, 20.0) if is_truck else rng.uniform(1.0, 8.0))))
@@ -595,12 +596,68 @@ def _build_plan(
             break
     if not pieces:
         return None
-    return _assemble(pieces, drv, ends_at_exit), on_pad
+    return _assemble(pieces, drv, ends_at_exit, rng), on_pad
 
 
-def _assemble(pieces: Sequence[_Piece], drv: _Driver, ends_at_exit: bool) -> _Plan:
-    """Concatenate pieces, resample uniformly, smooth, build the speed profile."""
+@dataclass(frozen=True)
+class Moods:
+    """A driver is a person with moods, not a controller: along the path, stretches of ``stretch_m`` metres
+    (uniform) each get a speed factor. On open road the factor is ``open_road`` (small changes of pace, so
+    through-road speeds keep their calibration); near a junction, roundabout or pad (within ``near_m`` before
+    it, and in it) a stretch is cruising (``cruise``), hesitating (``p_hesitate``: ``hesitate``) or creeping
+    (``p_creep``: ``creep``), and starts with a stop for no visible reason with ``p_stop`` (dwell ``stop_s``),
+    after which the driver pulls away from standstill. Factors scale the speed caps; the curvature,
+    lateral-acceleration and yaw-rate limits still apply."""
+
+    stretch_m: tuple[float, float] = (30.0, 120.0)
+    near_m: float = 60.0
+    open_road: tuple[float, float] = (0.9, 1.06)
+    cruise: tuple[float, float] = (0.85, 1.08)
+    p_hesitate: float = 0.25
+    hesitate: tuple[float, float] = (0.35, 0.7)
+    p_creep: float = 0.05
+    creep: tuple[float, float] = (0.12, 0.3)
+    slow_m: tuple[float, float] = (6.0, 20.0)  # hesitating and creeping are short: a yield, not a slow drive
+    p_stop: float = 0.12
+    stop_s: tuple[float, float] = (1.0, 6.0)
+
+
+MOODS = Moods()
+
+
+def _mood_profile(near: npt.NDArray[np.bool_], rng: np.random.Generator, moods: Moods = MOODS
+                  ) -> tuple[FloatArray, list[tuple[int, float]]]:
+    """(speed factor (n,), stops [(index, dwell s)]) along a path of n points ``_DS_M`` apart; ``near`` (n,) marks
+    the points near a decision place."""
+    n = len(near)
+    factor = np.ones(n)
+    stops: list[tuple[int, float]] = []
+    i = int(rng.uniform(*moods.stretch_m) / _DS_M * rng.random())  # the first stretch is already under way
+    factor[:i] = rng.uniform(*moods.open_road)
+    while i < n:
+        j = min(n, i + int(rng.uniform(*moods.stretch_m) / _DS_M))
+        u = rng.random()
+        if not near[i:j].any():
+            factor[i:j] = rng.uniform(*moods.open_road)
+            i = j
+            continue
+        if u < moods.p_creep + moods.p_hesitate:
+            f = rng.uniform(*(moods.creep if u < moods.p_creep else moods.hesitate))
+            j = min(n, i + int(rng.uniform(*moods.slow_m) / _DS_M))
+        else:
+            f = rng.uniform(*moods.cruise)
+        factor[i:j] = f
+        if rng.random() < moods.p_stop and i > 0:
+            stops.append((i, float(rng.uniform(*moods.stop_s))))
+        i = j
+    return factor, stops
+
+
+def _assemble(pieces: Sequence[_Piece], drv: _Driver, ends_at_exit: bool,
+              rng: np.random.Generator | None = None) -> _Plan:
+    """Concatenate pieces, resample uniformly, smooth, build the speed profile (with :class:`Moods` when ``rng``)."""
     pts = np.concatenate([p.pts for p in pieces])
+    decision = np.concatenate([np.full(len(p.pts), p.decision) for p in pieces])
     cap = np.concatenate([p.cap for p in pieces])
     task = np.concatenate([p.task for p in pieces])
     stop_raw: list[tuple[int, float]] = []
@@ -611,7 +668,7 @@ def _assemble(pieces: Sequence[_Piece], drv: _Driver, ends_at_exit: bool) -> _Pl
     # drop duplicate points
     keep = np.concatenate([[True], np.hypot(*np.diff(pts, axis=0).T) > 1e-6])
     idx_map = np.cumsum(keep) - 1
-    pts, cap, task = pts[keep], cap[keep], task[keep]
+    pts, cap, task, decision = pts[keep], cap[keep], task[keep], decision[keep]
     stop_raw = [(int(idx_map[i]), d) for i, d in stop_raw]
     rs, s_in, s_out = _resample(pts)
     # light smoothing of joins (keep the ends fixed)
@@ -623,7 +680,18 @@ def _assemble(pieces: Sequence[_Piece], drv: _Driver, ends_at_exit: bool) -> _Pl
     near = np.clip(np.searchsorted(s_in, s_out), 0, len(s_in) - 1)
     task_u = task[near]
     cap_u = np.where(task_u == 2, cap[near] * drv.cls.loaded_speed_factor, cap[near])
-    stops = sorted({int(np.searchsorted(s_out, s_in[i])): d for i, d in stop_raw}.items())
+    stops_d = {int(np.searchsorted(s_out, s_in[i])): d for i, d in stop_raw}
+    if rng is not None:
+        ahead = int(MOODS.near_m / _DS_M)  # a place counts from near_m before it
+        dec_u = decision[near].astype(np.int32)
+        csum = np.concatenate([[0], np.cumsum(dec_u)])
+        k = np.arange(len(dec_u))
+        near_pts = (csum[np.minimum(k + ahead + 1, len(dec_u))] - csum[k]) > 0
+        mood, mood_stops = _mood_profile(near_pts, rng)
+        cap_u = cap_u * mood
+        for i, d in mood_stops:
+            stops_d.setdefault(i, d)
+    stops = sorted(stops_d.items())
     kappa = np.abs(_curvature(rs))
     v = np.minimum(cap_u, drv.v_des)
     kk = np.maximum(kappa, 1e-6)

@@ -1,0 +1,121 @@
+"""How predictable the simulated drivers are, measured with the project's own physics baselines.
+
+The figure real driving is compared on (issue 12): the 6-s ADE / FDE of the EKF-CTRA baseline from a 6-state,
+2 Hz history, and for pickups passing junctions, of constant velocity (CV) and constant turn rate and velocity
+(CTRV). Real references: the paper's EKF on real mine data, 2.195 m ADE / 5.485 m FDE; real pickup trajectories
+at mine junctions, CV ≈ 3.3 m and constant turn rate ≈ 2.3 m ADE. A sample is "at a junction" when a junction of
+the network read from its map (:mod:`model_export.world.from_map`) lies within ``JUNCTION_REACH_M`` of the
+vehicle's position.
+
+``python -m model_export.world.predictability DATA [--split train]`` (DATA = a dataset folder with ``maps/``
+and ``samples/``). Calibrate on the training split; report on the test split.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model_export.baselines import constant_velocity, ctra_rollout, ekf_ctra
+from model_export.samples import VEHICLE_TYPES, SampleSet
+
+JUNCTION_REACH_M = 40.0
+REFERENCE = {"ekf_ade_m": 2.195, "ekf_fde_m": 5.485, "junction_pickup_cv_ade_m": 3.3, "junction_pickup_ctrv_ade_m": 2.3}
+TOLERANCE = 0.25
+
+
+def ctrv(history: np.ndarray, horizon_steps: int = 12, step_s: float = 0.5) -> np.ndarray:
+    """Constant turn rate and velocity from the newest state's speed and yaw rate → (N, 1, H, 2) agent frame."""
+    h = np.asarray(history, dtype=np.float64)
+    newest = h[:, -1]
+    s = np.zeros((len(h), 6))
+    s[:, 0], s[:, 1], s[:, 2] = newest[:, 1], newest[:, 2], newest[:, 3]
+    s[:, 3] = np.maximum(newest[:, 4], 0.0)
+    s[:, 4] = np.nan_to_num(newest[:, 6])
+    xy = ctra_rollout(s, step_s * np.arange(1, horizon_steps + 1, dtype=np.float64))
+    c, sn = np.cos(newest[:, 3]), np.sin(newest[:, 3])
+    d = xy - newest[:, None, 1:3]
+    return np.stack([d[..., 0] * c[:, None] + d[..., 1] * sn[:, None],
+                     -d[..., 0] * sn[:, None] + d[..., 1] * c[:, None]], axis=-1)[:, None]
+
+
+def _ade_fde(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
+    err = np.hypot(*(pred[:, 0] - gt).transpose(2, 0, 1))
+    return float(err.mean()), float(err[:, -1].mean())
+
+
+def predictability(data: Path, split: str = "train", preset: str = "cpu96", max_samples: int | None = 20000,
+                   seed: int = 0) -> dict[str, Any]:
+    """The module docstring's figures on one split of a dataset, with the references and whether each is within
+    ±25 %."""
+    from model_export.world.from_map import network_from_drivable
+    from service.maps import load_maps_dir
+
+    ds = SampleSet.load(data / "samples" / preset, split)
+    n = len(ds)
+    idx = np.arange(n)
+    if max_samples is not None and n > max_samples:
+        idx = np.sort(np.random.default_rng(seed).choice(n, max_samples, replace=False))
+    a = {k: v[idx] for k, v in ds.arrays.items()}
+    hist, gt = a["history"].astype(np.float64), a["future"].astype(np.float64)
+    # the reference figures are for full 6-state histories: vehicles seen for less than 2.5 s are left out
+    full = a["history_len"] >= hist.shape[1]
+    hist, gt = hist[full], gt[full]
+    a = {k: v[full] for k, v in a.items()}
+    ekf = ekf_ctra(hist)
+    cv = constant_velocity(hist)
+    tr = ctrv(hist)
+    out: dict[str, Any] = {"split": split, "samples": int(len(gt))}
+    out["ekf_ade_m"], out["ekf_fde_m"] = _ade_fde(ekf, gt)
+    out["cv_ade_m"], _ = _ade_fde(cv, gt)
+    # junctions from the maps
+    maps = load_maps_dir(data / "maps")
+    names = ds.meta["sites"][split]
+    site_of = np.asarray(names)[a["site"].astype(int)] if len(names) else np.array([])
+    near = np.zeros(len(gt), dtype=bool)
+    pose = a["pose"]
+    for sid in set(site_of.tolist()):
+        net = network_from_drivable(maps[sid].drivable)
+        junctions = np.array([n.xy_m for n in net.nodes.values() if n.kind == "junction"]).reshape(-1, 2)
+        m = site_of == sid
+        if len(junctions):
+            d = np.min(np.hypot(pose[m, None, 0] - junctions[None, :, 0], pose[m, None, 1] - junctions[None, :, 1]),
+                       axis=1)
+            near[m] = d <= JUNCTION_REACH_M
+    pick = (a["vehicle"] == VEHICLE_TYPES.index("pickup")) & near
+    moving = hist[:, -1, 4] > 0.5
+    sel = pick & moving
+    out["junction_pickup_samples"] = int(sel.sum())
+    if sel.any():
+        out["junction_pickup_cv_ade_m"], _ = _ade_fde(cv[sel], gt[sel])
+        out["junction_pickup_ctrv_ade_m"], _ = _ade_fde(tr[sel], gt[sel])
+    checks = {}
+    for k, ref in REFERENCE.items():
+        if k in out:
+            out[k] = round(out[k], 3)
+            checks[k] = {"generated": out[k], "real": ref, "ratio": round(out[k] / ref, 3),
+                         "within_25pct": abs(out[k] / ref - 1.0) <= TOLERANCE}
+    out["cv_ade_m"] = round(out["cv_ade_m"], 3)
+    out["checks"] = checks
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m model_export.world.predictability", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("data", type=Path)
+    ap.add_argument("--split", default="train")
+    ap.add_argument("--preset", default="cpu96")
+    ap.add_argument("--max-samples", type=int, default=20000)
+    args = ap.parse_args(argv)
+    print(json.dumps(predictability(args.data, args.split, args.preset, args.max_samples), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
