@@ -251,6 +251,15 @@ def content_hash(paths: Sequence[Path], extra: dict[str, Any] | None = None) -> 
     return h.hexdigest()
 
 
+def _site_style(sm: SiteMap) -> str:
+    """The generator's site style (``site.style`` in the map file: "road" or "pad"); "road" for other maps."""
+    try:
+        site = json.loads(Path(sm.source).read_text(encoding="utf-8")).get("site", {})
+    except (OSError, ValueError):
+        return "road"
+    return str(site.get("style", "road")) if isinstance(site, dict) else "road"
+
+
 def render_split(
     raw: RawSamples, sites: dict[str, SiteMap], spec: RasterSpec, raster_path: Path, progress: bool = True
 ) -> None:
@@ -294,7 +303,8 @@ def build_samples(
     """Extract, split by site, pre-render, and write ``out_dir/<preset>/``. Returns the meta dict.
 
     ``all_in`` (a split name) puts every site in that split instead: a held-out evaluation set. ``stratify``
-    splits each drive side on its own (:func:`split_sites`), so validation and test hold left-hand sites too.
+    splits each (drive side, site style) on its own (:func:`split_sites`), so validation and test hold
+    left-hand and pad-dominated sites too.
     """
     spec = get_preset(preset)
     cfg = cfg or ExtractConfig(history_steps=spec.history_steps, step_s=spec.history_step_s)
@@ -308,7 +318,8 @@ def build_samples(
     if all_in:
         splits = {k: (sorted(sites) if k == all_in else []) for k in SPLITS}
     else:
-        strata: dict[str, str] | None = {sid: str(sm.drive_side) for sid, sm in sites.items()} if stratify else None
+        strata: dict[str, str] | None = {sid: f"{sm.drive_side}/{_site_style(sm)}" for sid, sm in sites.items()} \
+            if stratify else None
         splits = split_sites(list(sites), seed, strata=strata)
     folder = out_dir / spec.name
     folder.mkdir(parents=True, exist_ok=True)

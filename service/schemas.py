@@ -336,6 +336,9 @@ class MapSite(BaseModel):
     name: str | None = Field(default=None, description="Display name (defaults to the id).")
     origin: MapOrigin
     drive_side: Literal["right", "left"] = "right"
+    style: Literal["road", "pad"] | None = Field(
+        default=None, description="Optional, informational: how a generated site was drawn ('road': road-dominated; "
+        "'pad': shaped by large loading and dump areas). The service ignores it; dataset splits are stratified by it.")
 
 
 class SiteMapFile(BaseModel):

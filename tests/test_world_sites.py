@@ -14,7 +14,9 @@ from shapely.geometry import LinearRing, LineString, Point, Polygon
 
 from model_export.world.roadnet import PAD_KINDS, Site
 from model_export.world.sites import (
+    ONE_LANE_WIDTH_M,
     REGIONS,
+    TWO_LANE_WIDTH_M,
     find_switchbacks,
     generate_site,
     local_radius_m,
@@ -62,7 +64,7 @@ def test_geojson_contract(sites: dict[int, Site]) -> None:
         doc = json.loads(json.dumps(site_to_geojson(site)))
         assert doc["type"] == "FeatureCollection"
         meta = doc["site"]
-        assert set(meta) == {"id", "name", "origin", "drive_side"}
+        assert set(meta) == {"id", "name", "origin", "drive_side", "style"} and meta["style"] in ("road", "pad")
         assert meta["id"] == site.site_id and meta["drive_side"] in ("left", "right")
         region = next(r for r in REGIONS if r.lon[0] <= meta["origin"]["lon"] <= r.lon[1]
                       and r.lat[0] <= meta["origin"]["lat"] <= r.lat[1])
@@ -156,7 +158,7 @@ def test_widths(sites: dict[int, Site]) -> None:
     for site in sites.values():
         for e in site.network.edges.values():
             w = e.half_width_left_m + e.half_width_right_m
-            lo, hi = (12.0, 30.0) if e.lanes == 2 else (8.0, 12.0)
+            lo, hi = TWO_LANE_WIDTH_M if e.lanes == 2 else ONE_LANE_WIDTH_M
             assert lo - 1e-6 <= w.min() and w.max() <= hi + 1e-6, (e.edge_id, e.lanes, w.min(), w.max())
             assert e.half_width_left_m.min() > 3.0 and e.half_width_right_m.min() > 3.0
             lanes_seen.add(e.lanes)
@@ -226,3 +228,15 @@ def test_render_png(sites: dict[int, Site], tmp_path: Path) -> None:
     render_site_png(site, tmp_path / "plain.png", px_per_m=0.25, draw_graph=False)
     plain = cv2.imread(str(tmp_path / "plain.png"))
     assert set(np.unique(plain[..., 0])) >= {0, 255}
+
+
+def test_site_styles_shape_the_ground() -> None:
+    """Road-dominated sites have real-mine road widths; pad-dominated ones are shaped by large open areas."""
+    from model_export.world.geometry_stats import geometry_stats
+
+    road = geometry_stats(generate_site("style-road", 5, style="road").network.drivable, with_network=False)
+    pad = generate_site("style-pad", 5, style="pad")
+    assert pad.style == "pad"
+    pad_stats = geometry_stats(pad.network.drivable, with_network=False)
+    assert road["road_width_m"]["median"] >= 26.0
+    assert pad_stats["area_over_30m_from_edge"] >= 0.15 > road["area_over_30m_from_edge"]

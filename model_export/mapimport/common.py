@@ -6,16 +6,11 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import numpy.typing as npt
-import shapely
 from shapely.geometry.base import BaseGeometry
 
-from model_export.world.sites import _polygon_lonlat
+from model_export.world.sites import lonlat_polygons
 from service.geometry import SiteProjection
-from service.maps import SiteMap, iter_polygons, load_site_map
-
-LONLAT_GRID_DEG = 1e-8  # map_document writes lon/lat rounded to 8 decimals (about 1 mm)
+from service.maps import SiteMap, load_site_map
 
 
 def map_document(drivable_site_m: BaseGeometry, *, site_id: str, name: str, origin_lon_deg: float,
@@ -23,10 +18,9 @@ def map_document(drivable_site_m: BaseGeometry, *, site_id: str, name: str, orig
     """A GeoJSON FeatureCollection in the map contract: one ``drivable`` feature (lon/lat degrees, RFC 7946
     orientation) for ``drivable_site_m``, given in the site frame (metres east / north of the origin)."""
     proj = SiteProjection(origin_lon_deg, origin_lat_deg)
-    polys = iter_polygons(snap_to_written_grid(drivable_site_m, proj))
-    if not polys:
+    coords = lonlat_polygons(drivable_site_m, proj)
+    if not coords:
         raise ValueError("the drivable area is empty: nothing to write")
-    coords = [_polygon_lonlat(p, proj) for p in polys]
     geom = {"type": "Polygon", "coordinates": coords[0]} if len(coords) == 1 else {"type": "MultiPolygon",
                                                                                   "coordinates": coords}
     props: dict[str, Any] = {"class": "drivable"}
@@ -38,26 +32,6 @@ def map_document(drivable_site_m: BaseGeometry, *, site_id: str, name: str, orig
                  "drive_side": drive_side},
         "features": [{"type": "Feature", "properties": props, "geometry": geom}],
     }
-
-
-def snap_to_written_grid(area: BaseGeometry, projection: SiteProjection) -> BaseGeometry:
-    """``area`` (site frame) with its vertices on the 1e-8 degree lon/lat grid :func:`map_document` writes, snapped by
-    GEOS so it stays valid on that grid, then back in the site frame.
-
-    Without it, rounding the written lon/lat (about 1 mm) can make two rings that pass within a millimetre of each
-    other cross, and the service would repair the file (with a warning) every time it loads it.
-    """
-
-    def to_lonlat(xy: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-        lon, lat = projection.to_wgs84(xy[:, 0], xy[:, 1])
-        return np.column_stack([lon, lat])
-
-    def to_site(ll: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-        x, y = projection.to_site(ll[:, 0], ll[:, 1])
-        return np.column_stack([x, y])
-
-    snapped = shapely.set_precision(shapely.transform(area, to_lonlat), LONLAT_GRID_DEG)
-    return shapely.transform(shapely.make_valid(snapped), to_site)
 
 
 def write_and_validate(doc: dict[str, Any], out: Path) -> SiteMap:

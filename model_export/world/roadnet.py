@@ -110,3 +110,5 @@ class Site:
     # written to the GeoJSON map, site frame.
     drivable_parts: list[BaseGeometry] = field(default_factory=list)
     non_drivable_parts: list[BaseGeometry] = field(default_factory=list)
+    # "road": a road-dominated mine; "pad": one shaped by huge irregular loading and dump areas
+    style: Literal["road", "pad"] = "road"

@@ -60,7 +60,7 @@ JUNCTION_ZONE_M = 30.0  # largest junction clear radius (used for spacing while 
 MIN_RADIUS_M = 16.0  # centreline radius limit away from switchback hairpins
 PAD_MIN_CLEAR_M = 28.0  # every pad keeps at least this clear radius
 ASYM = 0.06  # left/right asymmetry of the half-widths (fraction)
-TWO_LANE_WIDTH_M = (12.0, 30.0)
+TWO_LANE_WIDTH_M = (14.0, 50.0)
 ONE_LANE_WIDTH_M = (8.0, 12.0)
 HAIRPIN_RADIUS_M = (15.0, 25.0)
 
@@ -247,7 +247,7 @@ class _WidthSpec:
 def _width_spec(rng: np.random.Generator, lanes: int, max_total_m: float | None = None) -> _WidthSpec:
     if lanes == 2:
         lo, hi = TWO_LANE_WIDTH_M
-        base, rough = rng.uniform(15.0, 24.0), rng.uniform(0.3, 1.0)
+        base, rough = rng.uniform(24.0, 42.0), rng.uniform(0.3, 1.0)
     else:
         lo, hi = ONE_LANE_WIDTH_M
         base, rough = rng.uniform(9.3, 10.7), rng.uniform(0.3, 0.5)
@@ -281,8 +281,10 @@ class _PadShape:
 class _Gen:
     """Mutable state while one site is drawn. Node ``zone`` radii are the spacing radii."""
 
-    def __init__(self, rng: np.random.Generator, width_m: float, height_m: float) -> None:
+    def __init__(self, rng: np.random.Generator, width_m: float, height_m: float,
+                 pad_radius_m: tuple[float, float] = (38.0, 56.0)) -> None:
         self.rng = rng
+        self.pad_radius_m = pad_radius_m
         self.W, self.H = width_m, height_m
         self.scale = float(np.clip(min(width_m, height_m) / 1800.0, 0.6, 1.3))
         self.nodes: dict[int, Node] = {}
@@ -438,7 +440,7 @@ class _Gen:
     # ---- pads
     def pad_shape(self, c: FloatArray) -> _PadShape:
         rng = self.rng
-        r_mean = float(rng.uniform(38.0, 56.0))
+        r_mean = float(rng.uniform(*self.pad_radius_m))
         harm = float(rng.uniform(0.06, 0.15))
         rough = float(rng.uniform(0.3, 1.0))
         perim = 2 * math.pi * r_mean
@@ -996,7 +998,17 @@ def _pick_region(rng: np.random.Generator) -> _Region:
     return REGIONS[int(rng.choice(len(REGIONS), p=w / w.sum()))]
 
 
-def generate_site(site_id: str, seed: int, *, size_m: tuple[float, float] | None = None) -> Site:
+PAD_STYLE_SHARE = 0.3  # share of pad-dominated sites
+STYLE_PAD_RADIUS_M = {"road": (38.0, 56.0), "pad": (65.0, 130.0)}
+
+
+def site_style(seed: int) -> Literal["road", "pad"]:
+    """The site's style, from its own stream so the layout's random draws are unchanged by it."""
+    return "pad" if np.random.default_rng([seed, 1]).random() < PAD_STYLE_SHARE else "road"
+
+
+def generate_site(site_id: str, seed: int, *, size_m: tuple[float, float] | None = None,
+                  style: Literal["road", "pad"] | None = None) -> Site:
     """Draw one procedural open-pit mine site (site frame, metres); same seed → identical site.
 
     ``size_m`` = (width east–west, height north–south) of the site rectangle in metres,
@@ -1014,7 +1026,8 @@ def generate_site(site_id: str, seed: int, *, size_m: tuple[float, float] | None
     lon = float(rng.uniform(*region.lon))
     lat = float(rng.uniform(*region.lat))
     name = f"{rng.choice(_SYL_A)}{rng.choice(_SYL_B)} {rng.choice(_SYL_C)} Mine ({region.name})"
-    g = _Gen(rng, width, height)
+    style = style or site_style(seed)
+    g = _Gen(rng, width, height, pad_radius_m=STYLE_PAD_RADIUS_M[style])
     n_load = int(rng.integers(2, 9))
     n_dc = int(rng.integers(1, 4))
     placed = g.build_pit(n_load)
@@ -1078,7 +1091,7 @@ def generate_site(site_id: str, seed: int, *, size_m: tuple[float, float] | None
     drivable_parts, non_drivable_parts, area = _assemble(g)
     net = RoadNetwork(nodes=dict(sorted(g.nodes.items())), edges=dict(sorted(g.edges.items())), drivable=area)
     return Site(site_id=site_id, name=name, origin_lon_deg=lon, origin_lat_deg=lat, drive_side=region.drive_side,
-                network=net, drivable_parts=drivable_parts, non_drivable_parts=non_drivable_parts)
+                network=net, drivable_parts=drivable_parts, non_drivable_parts=non_drivable_parts, style=style)
 
 
 def realistic_bench_site(seed: int = 20240601) -> Site:
@@ -1086,17 +1099,28 @@ def realistic_bench_site(seed: int = 20240601) -> Site:
     return generate_site("bench-3x2km", seed, size_m=(3000.0, 2000.0))
 
 
-def _ring_lonlat(coords: Any, proj: SiteProjection) -> list[list[float]]:
-    arr = np.asarray(coords, dtype=np.float64)
-    lon, lat = proj.to_wgs84(arr[:, 0], arr[:, 1])
-    ring = [[round(float(a), 8), round(float(b), 8)] for a, b in zip(lon, lat)]
-    ring[-1] = list(ring[0])
-    return ring
+LONLAT_GRID_DEG = 1e-8  # map files carry lon/lat to 8 decimals (about 1 mm)
 
 
-def _polygon_lonlat(p: Polygon, proj: SiteProjection) -> list[list[list[float]]]:
-    p = orient(p, sign=1.0)  # exterior CCW, holes CW (RFC 7946); tmerc keeps orientation
-    return [_ring_lonlat(p.exterior.coords, proj)] + [_ring_lonlat(r.coords, proj) for r in p.interiors]
+def lonlat_polygons(geom: BaseGeometry, proj: SiteProjection) -> list[list[list[list[float]]]]:
+    """A site-frame (Multi)Polygon as GeoJSON polygon coordinates in lon/lat (RFC 7946: exterior CCW, holes CW).
+
+    Vertices are snapped by GEOS to the 1e-8 degree grid the file carries, keeping the result valid there:
+    rounding alone could make rings that pass within a millimetre of each other cross, and the service would
+    repair the map (with a warning) every time it loads it.
+    """
+
+    def to_lonlat(xy: FloatArray) -> FloatArray:
+        lon, lat = proj.to_wgs84(xy[:, 0], xy[:, 1])
+        return np.column_stack([lon, lat])
+
+    ll = shapely.set_precision(shapely.make_valid(shapely.transform(geom, to_lonlat)), LONLAT_GRID_DEG)
+    out = []
+    for p in iter_polygons(shapely.make_valid(ll)):
+        p = orient(p, sign=1.0)
+        rings = [p.exterior.coords, *(r.coords for r in p.interiors)]
+        out.append([[[round(float(a), 8), round(float(b), 8)] for a, b in ring] for ring in rings])
+    return out
 
 
 def site_to_geojson(site: Site) -> dict[str, Any]:
@@ -1105,13 +1129,13 @@ def site_to_geojson(site: Site) -> dict[str, Any]:
     feats: list[dict[str, Any]] = []
     for cls, parts in (("drivable", site.drivable_parts), ("non_drivable", site.non_drivable_parts)):
         for g in parts:
-            polys = _polygonal(g)
-            if not polys:
+            coords = lonlat_polygons(g, proj)
+            if not coords:
                 continue
-            if len(polys) == 1:
-                geom = {"type": "Polygon", "coordinates": _polygon_lonlat(polys[0], proj)}
+            if len(coords) == 1:
+                geom = {"type": "Polygon", "coordinates": coords[0]}
             else:
-                geom = {"type": "MultiPolygon", "coordinates": [_polygon_lonlat(p, proj) for p in polys]}
+                geom = {"type": "MultiPolygon", "coordinates": coords}
             feats.append({"type": "Feature", "properties": {"class": cls}, "geometry": geom})
     return {
         "type": "FeatureCollection",
@@ -1120,6 +1144,7 @@ def site_to_geojson(site: Site) -> dict[str, Any]:
             "name": site.name,
             "origin": {"lon": site.origin_lon_deg, "lat": site.origin_lat_deg},
             "drive_side": site.drive_side,
+            "style": site.style,
         },
         "features": feats,
     }
