@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -29,6 +30,9 @@ from model_export.dataset import ExtractConfig, build_samples, content_hash
 from model_export.feeds import FeedMix
 from service.raster import DEFAULT_PRESET
 
+DEFAULT_SITES = 300
+DEFAULT_DURATION_S = 40.0
+DEFAULT_DEGRADED_SHARE = 0.15  # with the drivers' moods, puts the EKF's 6-s error near real mine data's
 GENERATOR_VERSION = "2"  # 2: sites split by drive side (stratified)
 
 
@@ -67,17 +71,18 @@ def site_job(sid: str, sseed: int, duration_s: float, n_vehicles: int, site_size
 def generate(
     out: Path,
     *,
-    n_sites: int = 30,
+    n_sites: int = DEFAULT_SITES,
     seed: int = 0,
-    duration_s: float = 300.0,
+    duration_s: float = DEFAULT_DURATION_S,
     n_vehicles: int = 10,
     preset: str = DEFAULT_PRESET,
     csv: bool = False,
     report: bool = True,
     site_size_m: tuple[float, float] | None = None,
     progress: bool = True,
-    degraded_share: float = 0.0,
+    degraded_share: float = DEFAULT_DEGRADED_SHARE,
     workers: int = 1,
+    reference_maps: list[Path] | None = None,
 ) -> dict[str, Any]:
     """Build the whole dataset; returns the manifest."""
     from tqdm import tqdm
@@ -152,7 +157,7 @@ def generate(
     if report:
         from model_export.world.report import write_report
 
-        write_report(out, sites, tracks, manifest, progress=progress)
+        write_report(out, sites, tracks, manifest, progress=progress, reference_maps=reference_maps)
         manifest["build_seconds"]["total"] = round(time.perf_counter() - t_start, 1)
         (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return manifest
@@ -161,15 +166,18 @@ def generate(
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model_export.generate", description=__doc__.split("\n")[0])
     ap.add_argument("--out", required=True, type=Path, help="output folder")
-    ap.add_argument("--sites", type=int, default=30, help="number of sites (default %(default)s)")
+    ap.add_argument("--sites", type=int, default=DEFAULT_SITES, help="number of sites (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--duration-s", type=float, default=300.0, help="simulated seconds per site")
+    ap.add_argument("--duration-s", type=float, default=DEFAULT_DURATION_S, help="simulated seconds per site")
     ap.add_argument("--vehicles", type=int, default=10, help="vehicles per site")
     ap.add_argument("--preset", default=DEFAULT_PRESET, help="raster preset to pre-render")
     ap.add_argument("--csv", action="store_true", help="write tracks as CSV instead of Parquet")
     ap.add_argument("--no-report", action="store_true")
-    ap.add_argument("--workers", type=int, default=1, help="processes for the per-site work (same result for any count)")
-    ap.add_argument("--degraded-share", type=float, default=0.0,
+    ap.add_argument("--workers", type=int, default=max(1, min(4, os.cpu_count() or 1)),
+                    help="processes for the per-site work (same result for any count; default: the cores, at most 4)")
+    ap.add_argument("--reference-map", type=Path, action="append", default=[],
+                    help="a real map (the map contract) to compare the generated geometry with in the report")
+    ap.add_argument("--degraded-share", type=float, default=DEFAULT_DEGRADED_SHARE,
                     help="share of sample histories degraded as a fleet feed sends them (model_export/feeds.py)")
     ap.add_argument("--small", action="store_true", help="tiny dataset for tests: 3 small sites, 60 s, 4 vehicles")
     args = ap.parse_args(argv)
@@ -178,7 +186,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.sites, args.duration_s, args.vehicles = 3, 60.0, 4
         kw["site_size_m"] = (900.0, 750.0)
     m = generate(args.out, n_sites=args.sites, seed=args.seed, duration_s=args.duration_s, n_vehicles=args.vehicles,
-                 preset=args.preset, csv=args.csv, report=not args.no_report, degraded_share=args.degraded_share, workers=args.workers, **kw)
+                 preset=args.preset, csv=args.csv, report=not args.no_report, degraded_share=args.degraded_share, workers=args.workers,
+                 reference_maps=args.reference_map, **kw)
     print(json.dumps({"counts": m["counts"], "build_seconds": m["build_seconds"], "content_hash": m["content_hash"]}, indent=2))
     return 0
 

@@ -45,6 +45,8 @@ def ctrv(history: np.ndarray, horizon_steps: int = 12, step_s: float = 0.5) -> n
 
 
 def _ade_fde(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
+    if len(gt) == 0:
+        return float("nan"), float("nan")
     err = np.hypot(*(pred[:, 0] - gt).transpose(2, 0, 1))
     return float(err.mean()), float(err[:, -1].mean())
 

@@ -108,7 +108,93 @@ def _mix_png(counts: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def write_report(out: Path, sites: list[Site], tracks: dict[str, np.ndarray], manifest: dict[str, Any], progress: bool = True) -> Path:
+# Shape statistics of real open-pit masks (the same measurement as geometry_stats; issue 12's figures)
+REAL_GEOMETRY = [
+    ("a real mine mask (Jiangtong), road-dominated", 34.0, 49.0, 0.26, 0.04),
+    ("another real mine, pad-dominated", 38.0, 108.0, 0.45, 0.21),
+]
+
+
+def geometry_section(sites: list[Site], rep: Path, reference_maps: list[Path], max_network_sites: int = 12) -> list[str]:
+    """Shape statistics per site style against real masks (table, and side-by-side pictures when a real map is
+    given); junctions per km and curvature on up to ``max_network_sites`` sites per style."""
+    from model_export.world.geometry_stats import geometry_stats
+    from service.maps import load_site_map
+
+    lines = ["", "## Geometry against real mines", "",
+             "Road width = twice the distance transform on the skeleton of the drivable mask (0.5 m/px); open ground = "
+             "share of the drivable area farther than 15 / 30 m from any edge (`python -m model_export.world.geometry_stats`). "
+             "Generated rows are medians over the sites of each style.", "",
+             "| | sites | median road width (m) | p90 width (m) | area > 15 m from an edge | area > 30 m from an edge | "
+             "junctions per km | curvature p50 / p90 (1/m) |", "|---|---|---|---|---|---|---|---|"]
+    by_style: dict[str, list[dict[str, Any]]] = {}
+    for k, site in enumerate(sites):
+        if site.network.drivable is None:
+            continue
+        with_net = sum(1 for x in sites[:k] if x.style == site.style) < max_network_sites
+        by_style.setdefault(site.style, []).append(geometry_stats(site.network.drivable, with_network=with_net))
+    all_widths = []
+    for style, stats in sorted(by_style.items()):
+        med = [x["road_width_m"]["median"] for x in stats]
+        all_widths += med
+        p90 = [x["road_width_m"]["p90"] for x in stats]
+        o15 = [x["area_over_15m_from_edge"] for x in stats]
+        o30 = [x["area_over_30m_from_edge"] for x in stats]
+        jk = [x["junctions_per_km"] for x in stats if "junctions_per_km" in x]
+        k50 = [x["curvature_per_m"]["p50"] for x in stats if "curvature_per_m" in x]
+        k90 = [x["curvature_per_m"]["p90"] for x in stats if "curvature_per_m" in x]
+        lines.append(f"| generated, {style}-dominated | {len(stats)} | {np.median(med):.1f} | {np.median(p90):.1f} | "
+                     f"{np.median(o15):.1%} | {np.median(o30):.1%} | {np.median(jk):.2f} | {np.median(k50):.4f} / "
+                     f"{np.median(k90):.4f} |")
+    for ref_path in reference_maps:
+        sm = load_site_map(ref_path)
+        x = geometry_stats(sm.drivable)
+        lines.append(f"| {sm.site_id} (reference map) | 1 | {x['road_width_m']['median']:.1f} | {x['road_width_m']['p90']:.1f} | "
+                     f"{x['area_over_15m_from_edge']:.1%} | {x['area_over_30m_from_edge']:.1%} | {x['junctions_per_km']:.2f} | "
+                     f"{x['curvature_per_m']['p50']:.4f} / {x['curvature_per_m']['p90']:.4f} |")
+        _side_by_side(sites, sm, rep / f"geometry_vs_{sm.site_id}.png")
+    for name, w50, w90, a15, a30 in REAL_GEOMETRY:
+        lines.append(f"| {name} (issue 12) | 1 | {w50:.0f} | {w90:.0f} | {a15:.0%} | {a30:.0%} | – | – |")
+    if all_widths:
+        lines += ["", f"Median road width over all generated sites: {np.median(all_widths):.1f} m (target ≥ 26 m)."]
+    lines += [f"![{p.name}]({p.name})" for p in sorted(rep.glob("geometry_vs_*.png"))]
+    return lines
+
+
+def _side_by_side(sites: list[Site], ref: Any, path: Path, px_m: float = 4.0) -> None:
+    """One road-dominated and one pad-dominated generated site beside the reference map, same scale."""
+    import cv2
+
+    from service.maps import render_bitmap
+
+    picks = [next(s for s in sites if s.style == style) for style in ("road", "pad") if any(s.style == style for s in sites)]
+    imgs = [render_bitmap(ref.drivable, px_m).mask] + [render_bitmap(s.network.drivable, px_m).mask for s in picks
+                                                        if s.network.drivable is not None]
+    h = max(i.shape[0] for i in imgs)
+    row = np.concatenate([np.pad(i, ((0, h - i.shape[0]), (0, 20)), constant_values=60) for i in imgs], axis=1)
+    cv2.imwrite(str(path), row)
+
+
+def predictability_section(out: Path) -> list[str]:
+    """EKF / CV / CTRV figures of the generated drivers against real driving (train split = calibration, test split =
+    report)."""
+    from model_export.world.predictability import REFERENCE, predictability
+
+    lines = ["", "## Predictability against real driving", "",
+             "6-s horizon, 6 states at 2 Hz, the project's own baselines (`python -m model_export.world.predictability`). "
+             "Real: the paper's EKF on real mine data; real pickup trajectories at mine junctions (CV, constant turn "
+             "rate). Within = ±25 %.", "",
+             "| figure | real | generated, train | generated, test | within (test) |", "|---|---|---|---|---|"]
+    res = {split: predictability(out, split) for split in ("train", "test")}
+    for key, ref in REFERENCE.items():
+        tr, te = res["train"].get(key), res["test"].get(key)
+        ok = res["test"]["checks"].get(key, {}).get("within_25pct")
+        lines.append(f"| {key} | {ref} | {tr} | {te} | {'yes' if ok else '**no**'} |")
+    return lines
+
+
+def write_report(out: Path, sites: list[Site], tracks: dict[str, np.ndarray], manifest: dict[str, Any], progress: bool = True,
+                 reference_maps: list[Path] | None = None) -> Path:
     """Write ``out/report/report.md`` and its figures; returns the Markdown path."""
     rep = out / "report"
     rep.mkdir(exist_ok=True)
@@ -151,6 +237,8 @@ def write_report(out: Path, sites: list[Site], tracks: dict[str, np.ndarray], ma
     lines.append(render_markdown(calibration_table(tracks)))
     plot_calibration(tracks, rep / "calibration.png")
     lines += ["", "![calibration](calibration.png)"]
+    lines += geometry_section(sites, rep, reference_maps or [])
+    lines += predictability_section(out)
     # sites and tracks
     lines += ["", "## Sites", "", "Each site's map (drivable white) is `sites/<id>.png`; sample tracks on a few of them:", ""]
     for site in sites[:4]:
