@@ -115,9 +115,11 @@ REAL_GEOMETRY = [
 ]
 
 
-def geometry_section(sites: list[Site], rep: Path, reference_maps: list[Path], max_network_sites: int = 12) -> list[str]:
+def geometry_section(sites: list[Site], rep: Path, reference_maps: list[Path], max_sites: int = 24,
+                     max_network_sites: int = 8) -> list[str]:
     """Shape statistics per site style against real masks (table, and side-by-side pictures when a real map is
-    given); junctions per km and curvature on up to ``max_network_sites`` sites per style."""
+    given), over the first ``max_sites`` sites of each style (a site takes seconds); junctions per km and curvature
+    on the first ``max_network_sites`` of them."""
     from model_export.world.geometry_stats import geometry_stats
     from service.maps import load_site_map
 
@@ -128,11 +130,11 @@ def geometry_section(sites: list[Site], rep: Path, reference_maps: list[Path], m
              "| | sites | median road width (m) | p90 width (m) | area > 15 m from an edge | area > 30 m from an edge | "
              "junctions per km | curvature p50 / p90 (1/m) |", "|---|---|---|---|---|---|---|---|"]
     by_style: dict[str, list[dict[str, Any]]] = {}
-    for k, site in enumerate(sites):
-        if site.network.drivable is None:
+    for site in sites:
+        done = by_style.setdefault(site.style, [])
+        if site.network.drivable is None or len(done) >= max_sites:
             continue
-        with_net = sum(1 for x in sites[:k] if x.style == site.style) < max_network_sites
-        by_style.setdefault(site.style, []).append(geometry_stats(site.network.drivable, with_network=with_net))
+        done.append(geometry_stats(site.network.drivable, with_network=len(done) < max_network_sites))
     all_widths = []
     for style, stats in sorted(by_style.items()):
         med = [x["road_width_m"]["median"] for x in stats]
