@@ -378,7 +378,7 @@ def _transition(
         tout = min(r * f, 0.45 * len_out)
         p0, t0 = _lane_point(sm, drv, e_in, n_in_from, len_in - tin)
         p3, t3 = _lane_point(sm, drv, e_out, node.node_id, tout)
-        for h in (handle, min(handle + 0.12, 0.72)):
+        for h in (handle, min(handle + 0.12, 0.6)):
             pts = _bezier(p0, t0, p3, t3, h)
             k = _feasible(pts, drv.cls.min_turn_radius_m * 1.08)
             on = sm.ok(pts)
@@ -869,7 +869,7 @@ def _draw_driver(cls: VehicleClass, rng: np.random.Generator) -> _Driver:
         b_max=u(cls.brake_max_m_s2),
         j_max=u(cls.jerk_max_m_s3),
         lane_frac=float(rng.uniform(0.35, 0.6)),
-        cut=float(rng.uniform(0.45, 0.6)),
+        cut=float(rng.uniform(0.28, 0.42)),
         p_stop=float(rng.uniform(0.1, 0.35)),
         p_yield=float(rng.uniform(0.05, 0.2)),
     )
