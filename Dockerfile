@@ -7,7 +7,7 @@
 #   docker run --rm -p 8000:8000 -v /srv/mine/maps:/app/maps:ro mine-motion-prediction   # a mine's own maps
 #   docker stop --time 30 CONTAINER                                              # graceful: drain, finish, exit 0
 #
-# Settings are MMP_* environment variables (README "Service" table), e.g. -e MMP_ORT_INTRA_OP_THREADS=2.
+# Settings are MMP_* environment variables (docs/api.md, "Settings"), e.g. -e MMP_ORT_INTRA_OP_THREADS=2.
 # BASE must provide python3 (3.11+) with the venv module: the public python:3.11-slim, or a local Debian
 # bookworm image with python3 + python3-venv (bench/container_test.sh builds one with debootstrap).
 # MODEL is the model file baked in as /app/models/default.onnx. deploy/docker/wheels/ may hold a
