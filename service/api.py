@@ -41,7 +41,7 @@ from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import __version__
-from service.errors import Forbidden, ReloadFailed, RequestInvalid, TooLarge, Unauthorized, Unavailable, UnknownSite
+from service.errors import Forbidden, ReloadFailed, RequestInvalid, TooLarge, Unavailable, UnknownSite
 from service.maps import MapError, load_maps_dir_isolated
 from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from service.metrics import ServiceMetrics
@@ -215,13 +215,13 @@ class EdgeMiddleware:
         reserved = 0
         try:
             app_receive = receive
+            refusal = self._refuse_from_headers(method, scope["path"], headers)
+            if refusal is not None:
+                code, detail = refusal
+                await self._send_json(send_wrapped, code, {"detail": detail, "request_id": rid}, close=True,
+                                      headers=self._refusal_headers.get(code, ()))
+                return
             if method in _BODY_METHODS:
-                refusal = self._refuse_before_body(scope["path"], headers)
-                if refusal is not None:
-                    code, detail = refusal
-                    await self._send_json(send_wrapped, code, {"detail": detail, "request_id": rid}, close=True,
-                                          headers=self._refusal_headers.get(code, ()))
-                    return
                 body_or_error = await self._read_body(headers, receive)
                 reserved = body_or_error[1]
                 got = body_or_error[0]
@@ -262,13 +262,16 @@ class EdgeMiddleware:
                     **{k: v for k, v in ctx.items() if k != "request_id"},
                 })
 
-    def _refuse_before_body(self, path: str, headers: dict[bytes, bytes]) -> tuple[int, str] | None:
-        """401 (token, on the protected routes) and 415 (a Content-Encoding) are decided from the headers alone,
-        before a byte of the body is read (so a client without the token cannot make the service hold its body)."""
+    def _refuse_from_headers(self, method: str, path: str, headers: dict[bytes, bytes]) -> tuple[int, str] | None:
+        """401 (the token: the one check, for every method on the protected routes) and 415 (a Content-Encoding on a
+        body) are decided from the headers alone, before a byte of the body is read, so a client without the token
+        cannot make the service hold its body."""
         settings = self.state.settings
         if settings.api_token is not None and path.startswith(_PROTECTED_PREFIXES):
             if not token_ok(settings, headers.get(b"authorization", b"").decode("latin-1")):
                 return 401, UNAUTHORIZED_DETAIL
+        if method not in _BODY_METHODS:
+            return None
         encoding = headers.get(b"content-encoding", b"").decode("latin-1").strip()
         if encoding and encoding.lower() != "identity":
             return 415, (f"Content-Encoding {encoding!r} is not supported; send the body uncompressed "
@@ -384,20 +387,10 @@ def token_ok(settings: Settings, authorization: str) -> bool:
     return ok and scheme.lower() == "bearer"
 
 
-async def require_token(request: Request) -> None:
-    """With ``MMP_API_TOKEN`` set: 401 unless ``Authorization: Bearer <token>``.
-
-    The edge already refused a body-carrying request without it before reading the body; this covers the rest.
-    """
-    if not token_ok(_state(request).settings, request.headers.get("authorization", "")):
-        raise Unauthorized(UNAUTHORIZED_DETAIL)
-
-
 async def require_admin(request: Request) -> None:
-    """Admin calls need a configured token (403 when ``MMP_API_TOKEN`` is unset) and that token (401)."""
+    """Admin calls need a configured token: 403 while ``MMP_API_TOKEN`` is unset (the edge checks the token itself)."""
     if _state(request).settings.api_token is None:
         raise Forbidden("admin calls are disabled: set MMP_API_TOKEN to enable them (or send SIGHUP to reload maps)")
-    await require_token(request)
 
 
 def _require_json(request: Request) -> None:
@@ -460,9 +453,8 @@ def _routes(app: FastAPI) -> None:
         With `filter_non_drivable` (default) a mode whose path crosses non-drivable ground gets probability 0 and the
         rest are renormalised; if every mode fails the raw probabilities stand and `warnings` says so.
         """
-        # The token check and the predictor lookup are called, not declared as dependencies: FastAPI's dependency
-        # resolution costs ~0.1 ms a request, a fair share of a 1-agent prediction's overhead.
-        await require_token(request)
+        # The predictor lookup is called, not declared as a dependency: FastAPI's dependency resolution costs
+        # ~0.1 ms a request, a fair share of a 1-agent prediction's overhead. The edge checked the token.
         predictor = await get_predictor(request)
         _require_json(request)
         body = await request.body()
@@ -476,7 +468,6 @@ def _routes(app: FastAPI) -> None:
         responses={200: {"content": {"image/png": {}}, "description": "RGB PNG, 4x the raster size."}, **_PREDICT_ERRORS},
         openapi_extra=_REQUEST_BODY,
         tags=["prediction"],
-        dependencies=[Depends(require_token)],
     )
     async def render(request: Request, predictor: PredictorDep) -> Response:
         """The same body as `/predict` with exactly one agent. Modes are shaded by probability (darkest = likeliest);
@@ -559,11 +550,6 @@ def _exception_handlers(app: FastAPI) -> None:
     async def unsupported(request: Request, exc: Exception) -> Response:
         return _error(415, str(exc), request)
 
-    async def unauthorized(request: Request, exc: Exception) -> Response:
-        resp = _error(401, str(exc), request)
-        resp.headers["WWW-Authenticate"] = "Bearer"
-        return resp
-
     async def forbidden(request: Request, exc: Exception) -> Response:
         return _error(403, str(exc), request)
 
@@ -581,7 +567,7 @@ def _exception_handlers(app: FastAPI) -> None:
 
     handlers: dict[type[Exception], Callable[[Request, Exception], Awaitable[Response]]] = {
         RequestInvalid: invalid, UnknownSite: unknown_site, TooLarge: too_large, _UnsupportedMedia: unsupported,
-        Unavailable: unavailable, Unauthorized: unauthorized, Forbidden: forbidden, ReloadFailed: reload_failed,
+        Unavailable: unavailable, Forbidden: forbidden, ReloadFailed: reload_failed,
     }
     for exc_type, handler in handlers.items():
         app.add_exception_handler(exc_type, handler)

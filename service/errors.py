@@ -37,10 +37,6 @@ class Unavailable(RuntimeError):
         super().__init__(message)
 
 
-class Unauthorized(PermissionError):
-    """The bearer token is missing or wrong (→ 401 with ``WWW-Authenticate: Bearer``)."""
-
-
 class Forbidden(PermissionError):
     """The call is disabled by configuration (→ 403)."""
 

@@ -64,7 +64,6 @@ def _pixel_graph(skel: npt.NDArray[np.bool_]) -> nx.Graph:
     """Nodes: junction clusters and ends; edges: the pixel paths between them (attribute ``path``: (n, 2) rows, cols)."""
     rows, cols = np.nonzero(skel)
     on = set(zip(rows.tolist(), cols.tolist()))
-    h, w = skel.shape
 
     def nbrs(p: tuple[int, int]) -> list[tuple[int, int]]:
         r, c = p
@@ -114,16 +113,14 @@ def _pixel_graph(skel: npt.NDArray[np.bool_]) -> nx.Graph:
                 seen.add((cur, path[-2]))
                 a, b = label[p], label[cur]
                 if a != b or len(path) > 8:  # a loop back to the same junction only when it is a real ring
-                    key = max((d.get("key", 0) for _, _, d in g.edges(data=True)), default=0) + 1
                     if g.has_edge(a, b):  # parallel roads between the same two junctions: keep both, split one
                         mid = len(g)
                         half = len(path) // 2
                         g.add_node(mid, rc=np.array(path[half], dtype=np.float64), end=False)
-                        g.add_edge(a, mid, path=np.array(path[: half + 1], dtype=np.float64), key=key)
-                        g.add_edge(mid, b, path=np.array(path[half:], dtype=np.float64), key=key)
+                        g.add_edge(a, mid, path=np.array(path[: half + 1], dtype=np.float64))
+                        g.add_edge(mid, b, path=np.array(path[half:], dtype=np.float64))
                     else:
-                        g.add_edge(a, b, path=np.array(path, dtype=np.float64), key=key)
-    del h, w
+                        g.add_edge(a, b, path=np.array(path, dtype=np.float64))
     return g
 
 
