@@ -125,6 +125,26 @@ def constant_velocity(
     return _to_agent(np.stack([xs, ys], axis=-1), origin)
 
 
+def constant_turn_rate(
+    history: npt.ArrayLike,
+    pose: npt.ArrayLike | None = None,
+    horizon_steps: int = 12,
+    step_s: float = 0.5,
+) -> FloatArray:
+    """Constant turn rate and velocity (CTRV) from the newest state's speed and yaw rate (a missing yaw rate
+    counts as 0). history (N, k, 7) → (N, 1, H, 2) agent frame, m."""
+    _check_horizon(horizon_steps, step_s)
+    h = _check_history(history)
+    newest = _newest_valid(h)
+    origin = _origin(h, pose)
+    s = np.zeros((len(h), NX))
+    s[:, X], s[:, Y], s[:, TH] = newest[:, HX], newest[:, HY], newest[:, HTH]
+    s[:, V] = np.maximum(newest[:, HV], 0.0)
+    s[:, W] = np.nan_to_num(newest[:, HW])
+    xy = ctra_rollout(s, step_s * np.arange(1, horizon_steps + 1, dtype=np.float64))
+    return _to_agent(xy, origin)
+
+
 # --------------------------------------------------------------------------------------- CTRA
 
 

@@ -1,23 +1,29 @@
-"""``python -m model_export.evaluate``: the paper's Table 1 on the held-out **test sites**.
+"""``python -m model_export.evaluate``: the paper's Table 1 and what a planner's engineers need beside it.
 
-Rows: EKF (CTRA), constant velocity, and the MTP models (M = 1, 2, 3, 5). Columns: minADE,
-minFDE (metres), miss rate (final displacement of the best mode > 2 m, as Argoverse),
-brier-minFDE (Argoverse: minFDE + (1 − p)² of that mode), and the share of predicted modes
-whose path leaves drivable ground — raw, and after the service's drivable filter
-(:func:`service.drivable.filter_modes`; "after" counts off-road modes that still carry
-probability, which only happens where every mode of a sample failed). Also a per-manoeuvre
-breakdown, whether the top mode is ever off drivable ground after the filter, and figures
-like the paper's Figures 4–5.
+On the held-out **test sites** of a dataset (and, with ``--real DIR``, side by side on a real-geometry set built
+by :mod:`model_export.realgeom`), for the physics baselines — EKF (CTRA), constant velocity, constant turn rate
+(CTRV) — and every ``--model NAME=PATH``:
 
-Writes ``reports/evaluation.json`` (``rows``: one object per method with ``method``,
-``minADE``, ``minFDE``, ``miss_rate``, ``brier_minFDE``, ``offroad_modes_raw``,
-``offroad_modes_filtered``, ``samples``) and ``reports/evaluation.md`` with PNGs.
+* **Table 1**: minADE, minFDE (m), miss rate (best mode's final error > 2 m, Argoverse), brier-minFDE;
+* **Waymo-style** miss rate and soft mAP at 3 s and 6 s (lateral / longitudinal thresholds scaled by the
+  initial speed, :mod:`model_export.metrics`);
+* **calibration**: a reliability diagram of the top mode's probability against how often it is the best mode,
+  and its ECE;
+* **breakdowns**: per horizon (2, 4, 6 s), per vehicle type, per place (junction / pad / bend / road,
+  :mod:`model_export.places`), per input quality of the split as fed (clean / degraded history), per manoeuvre
+  and drive side; **junction coverage** (some mode takes the branch the vehicle took);
+* the share of modes off drivable ground, raw and after the service's filter (:func:`service.drivable.filter_modes`);
+* with ``--feeds``: the same windows re-fed at each input quality (:mod:`model_export.feedclass`), minADE per
+  class and against clean 2 Hz;
+* with ``--stability``: top-mode shifts under 1 cm / 1 mrad perturbations and between predictions 0.5 s apart
+  (:mod:`model_export.stability`).
+
+Writes ``OUT/evaluation.json`` and ``OUT/evaluation.md`` (:mod:`model_export.eval_report`) with PNGs.
 
 Example::
 
-    python -m model_export.evaluate --data data/default --preset cpu96 \\
-        --model mtp_m1=runs/m1/best.pt --model mtp_m2=runs/m2/best.pt --model mtp_m3=runs/m3/best.pt \\
-        --model mtp_m5=models/default.onnx
+    python -m model_export.evaluate --data data/default --real data/real-jiangtong --feeds --stability \\
+        --model mtp_m5=models/default.onnx --out reports
 """
 
 from __future__ import annotations
@@ -34,24 +40,33 @@ import numpy as np
 import numpy.typing as npt
 
 from model_export import metrics
-from model_export.baselines import constant_velocity, ekf_ctra
-from model_export.samples import MANOEUVRES, SampleSet, model_inputs
+from model_export.baselines import constant_turn_rate, constant_velocity, ekf_ctra
+from model_export.places import PLACES, SiteNodes, classify_places, junction_coverage, site_nodes
+from model_export.samples import MANOEUVRES, VEHICLE_TYPES, SampleSet, model_inputs
 from service.drivable import filter_modes
 from service.drive_side import mirror_agent_xy
 from service.geometry import agent_to_site_batch
 from service.maps import SiteMap, load_maps_dir
+from service.raster import DEFAULT_PRESET
 from service.render import draw_modes, encode_png
 
 if TYPE_CHECKING:
     from service.model import LoadedModel
 
-MISS_THRESHOLD_M = 2.0
-TARGETS = {"ekf_ratio_max": 0.40, "miss_rate_m5_max": 0.30}
+MISS_THRESHOLD_M = metrics.MISS_THRESHOLD_M
+HORIZONS_S = (2.0, 4.0, 6.0)
+WAYMO_TIMES_S = (3.0, 6.0)
+BASELINES = ("ekf", "constant_velocity", "ctrv")
+#: Issue 13's targets (M = 5 model against the EKF on the same samples).
+TARGETS: dict[str, Any] = {"test": {"over_ekf_max": 0.35, "miss_rate_max": 0.15, "junction_coverage_min": 0.8},
+           "real": {"over_ekf_max": 0.40, "miss_rate_max": 0.25},
+           "ece_max": 0.05, "fleet_over_clean_max": 1.10, "perturbation_shift_median_max_m": 0.02,
+           "perturbation_flips_max": 0.02}
 
 
 @dataclass
 class Prediction:
-    """One method's output on the test split: trajectories (N, M, H, 2) agent frame m, probabilities (N, M)."""
+    """One method's output on a split: trajectories (N, M, H, 2) agent frame m, probabilities (N, M)."""
 
     method: str
     traj: npt.NDArray[np.float64]
@@ -101,8 +116,19 @@ def predict_model(
     model, cfg, _ = load_checkpoint(path)
     if cfg.raster_size_px != ds.spec.size_px:
         raise ValueError(f"{path}: trained on {cfg.raster_size_px} px rasters, the data has {ds.spec.size_px} px")
-    t, p = predict(model, ds, batch=batch, drive_side=drive_side)
+    with torch.no_grad():
+        t, p = predict(model, ds, batch=batch, drive_side=drive_side)
     return t.astype(np.float64), p.astype(np.float64)
+
+
+def baselines(ds: SampleSet) -> list[Prediction]:
+    """The physics baselines on ``ds``: EKF (CTRA), constant velocity, constant turn rate (one mode each)."""
+    hist = ds.arrays["history"].astype(np.float64)
+    pose, h, step = ds.arrays["pose"], ds.horizon_steps, float(ds.meta.get("step_s", 0.5))
+    one = np.ones((len(ds), 1))
+    return [Prediction("ekf", ekf_ctra(hist, pose, h, step), one),
+            Prediction("constant_velocity", constant_velocity(hist, pose, h, step), one),
+            Prediction("ctrv", constant_turn_rate(hist, pose, h, step), one)]
 
 
 def offroad(
@@ -124,33 +150,38 @@ def offroad(
     return ok, filt, failed
 
 
-def table_row(pred: Prediction, gt: npt.NDArray[np.float64], ok: npt.NDArray[np.bool_], filt: npt.NDArray[np.float64],
-              failed: npt.NDArray[np.bool_]) -> dict[str, Any]:
-    s = metrics.summarise(pred.traj, gt, pred.probs, threshold_m=MISS_THRESHOLD_M)
-    n, m = ok.shape
-    still_off = (~ok) & (filt > 0)
-    top = np.argmax(filt, axis=1)
-    top_off = ~ok[np.arange(n), top]
-    return {
-        "method": pred.method,
-        "modes": int(m),
-        "minADE": s["min_ade"],
-        "minFDE": s["min_fde"],
-        "miss_rate": s["miss_rate"],
-        "brier_minFDE": s["brier_min_fde"],
-        "brier_minFDE_filtered": float(metrics.brier_min_fde(pred.traj, filt, gt).mean()),
-        "top1_ADE": s["top1_ade"],
-        "offroad_modes_raw": float((~ok).mean()),
-        "offroad_modes_filtered": float(still_off.sum() / max(1, n * m)),
-        "all_modes_offroad_samples": int(failed.sum()),
-        "top_mode_offroad_after_filter": int((top_off & ~failed).sum()),
-        "top_mode_offroad_after_filter_incl_all_failed": int(top_off.sum()),
-        "samples": int(n),
-    }
+@dataclass
+class SetContext:
+    """What every method's scoring on one sample set shares: ground truth, places, site nodes."""
+
+    name: str
+    ds: SampleSet
+    sites: dict[str, SiteMap]
+    site_names: list[str]
+    gt: npt.NDArray[np.float64]
+    place: npt.NDArray[np.int8]
+    junction: npt.NDArray[np.int64]
+    nodes: dict[int, SiteNodes]
 
 
-def _grouped(pred: Prediction, gt: npt.NDArray[np.float64], groups: dict[str, npt.NDArray[np.bool_]]) -> dict[str, dict[str, float]]:
-    """minADE / minFDE / miss rate / samples per non-empty group of samples."""
+def set_context(name: str, ds: SampleSet, sites: dict[str, SiteMap]) -> SetContext:
+    """Places and junction nodes of every sample of ``ds`` (from its sites' maps)."""
+    site_names = list(ds.meta["sites"][ds.split])
+    place = np.zeros(len(ds), dtype=np.int8)
+    junction = np.full(len(ds), -1, dtype=np.int64)
+    nodes: dict[int, SiteNodes] = {}
+    a = ds.arrays
+    for s in np.unique(a["site"]):
+        sel = np.flatnonzero(a["site"] == s)
+        nodes[int(s)] = site_nodes(sites[site_names[int(s)]])
+        place[sel], junction[sel] = classify_places(nodes[int(s)], a["pose"][sel], a["future_site"][sel],
+                                                    a["future"][sel].astype(np.float64))
+    return SetContext(name, ds, sites, site_names, a["future"].astype(np.float64), place, junction, nodes)
+
+
+def _group_metrics(pred: Prediction, gt: npt.NDArray[np.float64], groups: dict[str, npt.NDArray[np.bool_]]
+                   ) -> dict[str, dict[str, float]]:
+    """minADE / minFDE / miss rate / samples per non-empty group."""
     ade = metrics.min_ade(pred.traj, gt)
     fde = metrics.min_fde(pred.traj, gt)
     miss = metrics.miss_rate(pred.traj, gt, MISS_THRESHOLD_M)
@@ -158,18 +189,71 @@ def _grouped(pred: Prediction, gt: npt.NDArray[np.float64], groups: dict[str, np
                 "samples": int(sel.sum())} for g, sel in groups.items() if sel.any()}
 
 
-def per_manoeuvre(pred: Prediction, gt: npt.NDArray[np.float64], man: npt.NDArray[np.int8]) -> dict[str, dict[str, float]]:
-    groups = {"straight": ["straight"], "turns": ["left", "right", "u_turn"], "stops": ["stop"]}
-    return _grouped(pred, gt, {g: np.isin(man, [MANOEUVRES.index(x) for x in names]) for g, names in groups.items()})
+def per_horizon(pred: Prediction, gt: npt.NDArray[np.float64], step_s: float) -> dict[str, dict[str, float]]:
+    """minADE over the first T seconds, minFDE and miss rate at T, for T in :data:`HORIZONS_S`."""
+    out = {}
+    for t in HORIZONS_S:
+        k = int(round(t / step_s))
+        if k > gt.shape[1]:
+            continue
+        s = metrics.summarise(pred.traj[:, :, :k], gt[:, :k], threshold_m=MISS_THRESHOLD_M)
+        out[f"{t:g}s"] = {"minADE": s["min_ade"], "minFDE": s["min_fde"], "miss_rate": s["miss_rate"], "samples": s["n"]}
+    return out
 
 
-def per_drive_side(pred: Prediction, gt: npt.NDArray[np.float64], sides: npt.NDArray[np.str_]) -> dict[str, dict[str, float]]:
-    """minADE / minFDE / miss rate on the samples of right-hand and of left-hand sites."""
-    return _grouped(pred, gt, {side: sides == side for side in ("right", "left")})
+def score(pred: Prediction, ctx: SetContext) -> dict[str, Any]:
+    """Every figure of one method on one sample set (see the module docstring)."""
+    ds, gt = ctx.ds, ctx.gt
+    step_s = float(ds.meta.get("step_s", 0.5))
+    s = metrics.summarise(pred.traj, gt, pred.probs, threshold_m=MISS_THRESHOLD_M)
+    ok, filt, failed = offroad(pred, ds, ctx.sites, ctx.site_names)
+    n, m = ok.shape
+    top_off = ~ok[np.arange(n), np.argmax(filt, axis=1)]
+    speed = ds.arrays["state"][:, 0].astype(np.float64)
+    man = ds.arrays["manoeuvre"]
+    row: dict[str, Any] = {
+        "method": pred.method, "modes": int(m), "samples": int(n),
+        "minADE": s["min_ade"], "minFDE": s["min_fde"], "miss_rate": s["miss_rate"],
+        "brier_minFDE": s["brier_min_fde"], "top1_ADE": s["top1_ade"],
+        "offroad_modes_raw": float((~ok).mean()),
+        "offroad_modes_filtered": float(((~ok) & (filt > 0)).sum() / max(1, n * m)),
+        "top_mode_offroad_after_filter": int((top_off & ~failed).sum()),
+        "all_modes_offroad_samples": int(failed.sum()),
+    }
+    for t in WAYMO_TIMES_S:
+        k = int(round(t / step_s)) - 1
+        if k < gt.shape[1]:
+            row[f"waymo_miss_rate_{t:g}s"] = float(metrics.waymo_miss_rate(pred.traj, gt, speed, k, t).mean())
+            row[f"soft_mAP_{t:g}s"] = metrics.soft_map(pred.traj, pred.probs, gt, speed, k, t, buckets=man)
+    calib = metrics.top_mode_calibration(pred.traj, pred.probs, gt) if m > 1 else None
+    row["ece"] = calib["ece"] if calib else None
+    has = np.zeros(n, dtype=bool)
+    hit = np.zeros(n, dtype=bool)
+    site_idx = ds.arrays["site"]
+    pred_site = agent_to_site_batch(pred.traj, ds.arrays["pose"])
+    for si, nodes in ctx.nodes.items():
+        sel = np.flatnonzero((site_idx == si) & (ctx.junction >= 0))
+        if len(sel):
+            has[sel], hit[sel] = junction_coverage(nodes, ctx.junction[sel], ds.arrays["pose"][sel],
+                                                   ds.arrays["future_site"][sel], pred_site[sel])
+    row["junction_coverage"] = float(hit[has].mean()) if has.any() else None
+    row["junction_samples"] = int(has.sum())
+    degraded = ds.arrays["degraded"].astype(bool) if "degraded" in ds.arrays else np.zeros(n, dtype=bool)
+    breakdowns = {
+        "horizon": per_horizon(pred, gt, step_s),
+        "vehicle": _group_metrics(pred, gt, {v: ds.arrays["vehicle"] == i for i, v in enumerate(VEHICLE_TYPES)}),
+        "place": _group_metrics(pred, gt, {p: ctx.place == i for i, p in enumerate(PLACES)}),
+        "input": _group_metrics(pred, gt, {"clean": ~degraded, "degraded": degraded}),
+        "manoeuvre": _group_metrics(pred, gt, {g: np.isin(man, [MANOEUVRES.index(x) for x in names]) for g, names in
+                                               {"straight": ["straight"], "turns": ["left", "right", "u_turn"],
+                                                "stops": ["stop"]}.items()}),
+        "drive_side": _group_metrics(pred, gt, {side: ds.sample_drive_sides() == side for side in ("right", "left")}),
+    }
+    return {"row": row, "breakdowns": breakdowns, "calibration": calib, "drivable": ok}
 
 
 def figures(preds: list[Prediction], ds: SampleSet, oks: dict[str, npt.NDArray[np.bool_]], out_dir: Path,
-            n_fig: int = 6, seed: int = 0) -> list[str]:
+            n_fig: int = 6, seed: int = 0, prefix: str = "sample") -> list[str]:
     """Paper-style panels: per sample, one panel per method (raster, ground truth green, modes by probability)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     man = ds.arrays["manoeuvre"]
@@ -186,127 +270,162 @@ def figures(preds: list[Prediction], ds: SampleSet, oks: dict[str, npt.NDArray[n
             img = draw_modes(np.asarray(ds.rasters[i]), ds.spec, p.traj[i], p.probs[i], oks[p.method][i], gt_all[i], scale=3)
             cv2.putText(img, p.method, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
             panels.append(img)
-        fn = f"sample_{i}_{MANOEUVRES[int(man[i])]}.png"
+        fn = f"{prefix}_{i}_{MANOEUVRES[int(man[i])]}.png"
         (out_dir / fn).write_bytes(encode_png(np.concatenate(panels, axis=1)))
         files.append(fn)
     return files
 
 
-def _plot(rows: list[dict[str, Any]], path: Path) -> None:
-    import matplotlib
+def evaluate_set(ctx: SetContext, models: dict[str, Path], drive_side: str | None, fig_dir: Path | None = None
+                 ) -> dict[str, Any]:
+    """Baselines and models on one sample set → rows, breakdowns, calibration tables, figure files."""
+    preds = baselines(ctx.ds)
+    for name, path in models.items():
+        traj, probs = predict_model(path, ctx.ds, drive_side=drive_side)
+        preds.append(Prediction(name, traj, probs))
+    scored = {p.method: score(p, ctx) for p in preds}
+    by = {k: v["row"] for k, v in scored.items()}
+    for r in by.values():
+        r["over_ekf_minADE"] = r["minADE"] / by["ekf"]["minADE"]
+    figs: list[str] = []
+    if fig_dir is not None:
+        shown = [p for p in preds if p.method in ("ekf", *models)]
+        figs = figures(shown, ctx.ds, {k: v["drivable"] for k, v in scored.items()}, fig_dir, prefix=ctx.name)
+    return {"name": ctx.name, "samples": len(ctx.ds), "sites": ctx.site_names,
+            "dataset_hash": ctx.ds.meta.get("dataset_hash", ""), "rows": list(by.values()),
+            "breakdowns": {k: v["breakdowns"] for k, v in scored.items()},
+            "calibration": {k: v["calibration"] for k, v in scored.items() if v["calibration"] is not None},
+            "places": {p: int((ctx.place == i).sum()) for i, p in enumerate(PLACES)}, "figures": figs}
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), dpi=110)
-    names = [r["method"] for r in rows]
-    for ax, key, label in zip(axes, ("minADE", "minFDE", "miss_rate"), ("minADE (m)", "minFDE (m)", "miss rate (FDE > 2 m)")):
-        ax.bar(names, [r[key] for r in rows], color=["grey", "silver"] + ["tab:red"] * (len(rows) - 2))
-        ax.set_title(label)
-        ax.tick_params(axis="x", rotation=40)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+def feed_classes(data: Path, ds: SampleSet, sites: dict[str, SiteMap], models: dict[str, Path], drive_side: str | None,
+                 max_samples: int = 3000) -> dict[str, Any]:
+    """minADE per input-quality class (:mod:`model_export.feedclass`) on the same windows, and against clean 2 Hz."""
+    from model_export.feedclass import FEED_CLASSES, feed_class_sets
+    from model_export.world.tracks_io import read_tracks
+
+    tracks = next((p for p in (data / "tracks.parquet", data / "tracks.csv") if p.is_file()), None)
+    if tracks is None:
+        raise ValueError(f"{data}: no tracks.parquet / tracks.csv to re-feed the windows from")
+    cols = read_tracks(tracks, projections={k: v.projection for k, v in sites.items()})
+    sets = feed_class_sets(cols, sites, list(ds.meta["sites"][ds.split]), ds.spec, max_samples=max_samples)
+    out: dict[str, Any] = {"classes": list(FEED_CLASSES), "samples": len(next(iter(sets.values()))), "methods": {}}
+    for name, fs in sets.items():
+        gt = fs.arrays["future"].astype(np.float64)
+        preds = baselines(fs)[:1]
+        for mname, path in models.items():
+            traj, probs = predict_model(path, fs, drive_side=drive_side)
+            preds.append(Prediction(mname, traj, probs))
+        for pr in preds:
+            s = metrics.summarise(pr.traj, gt, threshold_m=MISS_THRESHOLD_M)
+            out["methods"].setdefault(pr.method, {})[name] = {"minADE": s["min_ade"], "minFDE": s["min_fde"],
+                                                              "miss_rate": s["miss_rate"]}
+    for d in out["methods"].values():
+        for name in d:
+            d[name]["over_clean"] = d[name]["minADE"] / d["clean_2hz"]["minADE"]
+    return out
+
+
+def stability_figures(data: Path, ds: SampleSet, sites: dict[str, SiteMap], model: Path, drive_side: str | None,
+                      n: int = 2000, consecutive_sites: int = 8) -> dict[str, Any]:
+    """:mod:`model_export.stability` on the split: perturbations, and predictions 0.5 s apart on a few sites."""
+    from model_export import stability
+    from model_export.feedclass import feed_class_sets
+    from model_export.world.tracks_io import read_tracks
+
+    def run(s: SampleSet) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        return predict_model(model, s, drive_side=drive_side)
+
+    names = list(ds.meta["sites"][ds.split])
+    out = {"perturbation": stability.perturbation(ds, sites, names, run, n=n)}
+    tracks = next((p for p in (data / "tracks.parquet", data / "tracks.csv") if p.is_file()), None)
+    if tracks is not None:
+        cols = read_tracks(tracks, projections={k: v.projection for k, v in sites.items()})
+        sub = names[:consecutive_sites]
+        half = feed_class_sets(cols, sites, sub, ds.spec, classes=["clean_2hz"], stride_s=0.5)["clean_2hz"]
+        out["consecutive"] = stability.consecutive(half, run, step_s=0.5)
+    return out
+
+
+def checks(res: dict[str, Any], model: str) -> dict[str, Any]:
+    """Issue 13's targets for ``model`` (the M = 5 candidate) → {name: {value, target, met}}."""
+    out: dict[str, Any] = {}
+
+    def put(name: str, value: float | None, target: float, le: bool = True) -> None:
+        if value is None:
+            return
+        out[name] = {"value": value, "target": target, "met": bool(value <= target if le else value >= target)}
+
+    for key, tgt in (("test", TARGETS["test"]), ("real", TARGETS["real"])):
+        part = res.get(key)
+        if not part:
+            continue
+        row = next((r for r in part["rows"] if r["method"] == model), None)
+        if row is None:
+            continue
+        put(f"{key}: minADE / EKF", row["over_ekf_minADE"], tgt["over_ekf_max"])
+        put(f"{key}: miss rate", row["miss_rate"], tgt["miss_rate_max"])
+        if "junction_coverage_min" in tgt:
+            put(f"{key}: junction coverage", row["junction_coverage"], tgt["junction_coverage_min"], le=False)
+        put(f"{key}: top-mode ECE", row["ece"], TARGETS["ece_max"])
+        fc = res.get(f"feeds_{key}", {}).get("methods", {}).get(model)
+        if fc:
+            put(f"{key}: fleet feed minADE / clean 2 Hz", fc["fleet"]["over_clean"], TARGETS["fleet_over_clean_max"])
+    st = res.get("stability", {}).get("perturbation")
+    if st:
+        for case in ("translate_1cm", "rotate_1mrad"):
+            put(f"perturbation {case}: median endpoint shift (m)", st[case]["endpoint_shift_median_m"],
+                TARGETS["perturbation_shift_median_max_m"])
+            put(f"perturbation {case}: top-mode flips", st[case]["top_mode_flips"], TARGETS["perturbation_flips_max"])
+    return out
+
+
+def _load(data: Path, preset: str, split: str, max_samples: int | None) -> tuple[SampleSet, dict[str, SiteMap]]:
+    ds = SampleSet.load(data / "samples" / preset, split)
+    if max_samples is not None and max_samples < len(ds):
+        ds = SampleSet(ds.split, ds.spec, ds.meta, {k: v[:max_samples] for k, v in ds.arrays.items()},
+                       ds.rasters[:max_samples], ds.folder)
+    return ds, load_maps_dir(data / "maps")
 
 
 def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path, max_samples: int | None = None,
-             drive_side: str | None = "model") -> dict[str, Any]:
-    """Table 1 on the test split; ``drive_side`` as in :func:`predict_model` (applies to every model)."""
-    ds = SampleSet.load(data / "samples" / preset, "test")
-    if max_samples is not None and max_samples < len(ds):
-        ds = SampleSet(ds.split, ds.spec, ds.meta, {k: v[:max_samples] for k, v in ds.arrays.items()}, ds.rasters[:max_samples],
-                       ds.folder)
-    site_names = list(ds.meta["sites"]["test"])
-    sites = load_maps_dir(data / "maps")
-    gt = ds.arrays["future"].astype(np.float64)
-    hist = ds.arrays["history"].astype(np.float64)
-    h_steps, step = ds.horizon_steps, float(ds.meta["step_s"])
-    preds = [
-        Prediction("ekf", ekf_ctra(hist, ds.arrays["pose"], h_steps, step), np.ones((len(ds), 1))),
-        Prediction("constant_velocity", constant_velocity(hist, ds.arrays["pose"], h_steps, step), np.ones((len(ds), 1))),
-    ]
-    for name, path in models.items():
-        traj, probs = predict_model(path, ds, drive_side=drive_side)
-        preds.append(Prediction(name, traj, probs))
-    rows, breakdown, oks, by_side = [], {}, {}, {}
-    sample_sides = ds.sample_drive_sides()
-    for p in preds:
-        ok, filt, failed = offroad(p, ds, sites, site_names)
-        oks[p.method] = ok
-        rows.append(table_row(p, gt, ok, filt, failed))
-        breakdown[p.method] = per_manoeuvre(p, gt, ds.arrays["manoeuvre"])
-        by_side[p.method] = per_drive_side(p, gt, sample_sides)
+             drive_side: str | None = "model", real: Path | None = None, feeds: bool = False, stability: bool = False,
+             max_feed_samples: int = 3000, candidate: str = "mtp_m5") -> dict[str, Any]:
+    """Everything of the module docstring; writes ``report_dir/evaluation.{json,md}`` and figures."""
+    from model_export.eval_report import write_report
+
     report_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = report_dir / "figures"
-    fig_files = figures([p for p in preds if p.method in ("ekf", "mtp_m2", "mtp_m3", "mtp_m5")] or preds, ds, oks, fig_dir)
-    _plot(rows, report_dir / "evaluation_table.png")
-    by = {r["method"]: r for r in rows}
-    checks: dict[str, Any] = {}
-    if "mtp_m5" in by:
-        ratio = by["mtp_m5"]["minADE"] / by["ekf"]["minADE"]
-        checks["m5_over_ekf_minADE"] = ratio
-        checks["m5_over_ekf_minADE_target_met"] = ratio <= TARGETS["ekf_ratio_max"]
-        checks["m5_miss_rate_target_met"] = by["mtp_m5"]["miss_rate"] <= TARGETS["miss_rate_m5_max"]
-        checks["top_mode_never_offroad_after_filter"] = by["mtp_m5"]["top_mode_offroad_after_filter"] == 0
-    mtp = [by[k] for k in ("mtp_m1", "mtp_m2", "mtp_m3", "mtp_m5") if k in by]
-    if len(mtp) > 1:
-        checks["minADE_falls_with_M"] = all(a["minADE"] > b["minADE"] for a, b in zip(mtp, mtp[1:]))
-        checks["minFDE_falls_with_M"] = all(a["minFDE"] > b["minFDE"] for a, b in zip(mtp, mtp[1:]))
-    result = {"split": "test", "test_sites": site_names, "dataset_hash": ds.meta.get("dataset_hash", ""),
-              "raster_preset": ds.spec.name, "miss_threshold_m": MISS_THRESHOLD_M, "rows": rows,
-              "per_manoeuvre": breakdown, "checks": checks, "models": {k: str(v) for k, v in models.items()},
-              "drive_side": drive_side, "test_site_drive_sides": dict(zip(site_names, ds.site_drive_sides())), "per_drive_side": by_side}
-    (report_dir / "evaluation.json").write_text(json.dumps(result, indent=2))
-    (report_dir / "evaluation.md").write_text(_markdown(result, fig_files))
-    return result
-
-
-def _group_rows(by_method: dict[str, dict[str, dict[str, float]]], groups: tuple[str, ...]) -> list[str]:
-    """Markdown table rows: per method, ``minADE / minFDE / miss (samples)`` per group."""
-    rows = []
-    for m, d in by_method.items():
-        cells = [f"{d[g]['minADE']:.2f} / {d[g]['minFDE']:.2f} / {d[g]['miss_rate']:.2f} ({d[g]['samples']})" if g in d else "–"
-                 for g in groups]
-        rows.append(f"| {m} | " + " | ".join(cells) + " |")
-    return rows
-
-
-def _markdown(res: dict[str, Any], figs: list[str]) -> str:
-    lines = ["# Evaluation on the held-out test sites", "",
-             f"Test sites: {', '.join(res['test_sites'])} ({res['rows'][0]['samples']} samples, raster `{res['raster_preset']}`, "
-             f"dataset `{res['dataset_hash'][:16]}`). Horizon 6 s at 2 Hz. Miss = final displacement of the best mode "
-             f"> {res['miss_threshold_m']:g} m (Argoverse). Brier-minFDE = minFDE + (1 − p)² of the minFDE mode. "
-             "Off-road = share of all predicted modes whose path (segments from the current position) leaves drivable "
-             "ground; *filtered* counts those still carrying probability after the service's drivable filter.", "",
-             "| method | minADE (m) | minFDE (m) | miss rate | brier-minFDE | off-road modes raw | off-road modes filtered | samples |",
-             "|---|---|---|---|---|---|---|---|"]
-    for r in res["rows"]:
-        lines.append(f"| {r['method']} | {r['minADE']:.3f} | {r['minFDE']:.3f} | {r['miss_rate']:.3f} | {r['brier_minFDE']:.3f} | "
-                     f"{r['offroad_modes_raw']:.3%} | {r['offroad_modes_filtered']:.3%} | {r['samples']} |")
-    lines += ["", "![table](evaluation_table.png)", "", "## Checks against the targets", ""]
-    for k, v in res["checks"].items():
-        lines.append(f"- {k}: {v:.3f}" if isinstance(v, float) else f"- {k}: {v}")
-    lines += ["", "## Per manoeuvre (minADE / minFDE / miss rate, samples)", "", "| method | straight | turns | stops |", "|---|---|---|---|"]
-    lines += _group_rows(res["per_manoeuvre"], ("straight", "turns", "stops"))
-    sides = res.get("test_site_drive_sides", {})
-    lines += ["", "## Per drive side (minADE / minFDE / miss rate, samples)", "",
-              "Left-hand test sites: " + (", ".join(k for k, v in sides.items() if v == "left") or "none") + ". Models are fed "
-              + ("their own drive side (other-side sites mirrored, as the service does)" if res.get("drive_side") == "model" else
-                 f"drive side `{res.get('drive_side')}`") + ".", "", "| method | right-hand sites | left-hand sites |", "|---|---|---|"]
-    lines += _group_rows(res.get("per_drive_side", {}), ("right", "left"))
-    lines += ["", "## Figures", "", "Raster the model saw; ground truth green; modes blue, darker = likelier (probability at the end); "
-              "dashed orange with a cross = mode the drivable filter zeroes.", ""]
-    lines += [f"![{f}](figures/{f})" for f in figs]
-    return "\n".join(lines) + "\n"
+    res: dict[str, Any] = {"raster_preset": preset, "miss_threshold_m": MISS_THRESHOLD_M, "drive_side": drive_side,
+                           "models": {k: str(v) for k, v in models.items()}, "targets": TARGETS}
+    parts = [("test", data)] + ([("real", real)] if real is not None else [])
+    for key, folder in parts:
+        ds, sites = _load(folder, preset, "test", max_samples)
+        res[key] = evaluate_set(set_context(key, ds, sites), models, drive_side, fig_dir)
+        res[key]["site_drive_sides"] = dict(zip(res[key]["sites"], ds.site_drive_sides()))
+        if feeds and models:
+            res[f"feeds_{key}"] = feed_classes(folder, ds, sites, models, drive_side, max_feed_samples)
+        if stability and key == "test" and candidate in models:
+            res["stability"] = stability_figures(folder, ds, sites, models[candidate], drive_side)
+    res["checks"] = checks(res, candidate)
+    (report_dir / "evaluation.json").write_text(json.dumps(res, indent=2))
+    write_report(res, report_dir)
+    return res
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m model_export.evaluate", description="Table 1 on the test sites.")
+    ap = argparse.ArgumentParser(prog="python -m model_export.evaluate", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True, type=Path, help="dataset folder (with maps/ and samples/)")
-    ap.add_argument("--preset", default="cpu96")
+    ap.add_argument("--preset", default=DEFAULT_PRESET)
     ap.add_argument("--model", action="append", default=[], help="NAME=PATH (.pt checkpoint or .onnx), e.g. mtp_m5=models/default.onnx")
+    ap.add_argument("--real", type=Path, default=None, help="a real-geometry set (python -m model_export.realgeom) to report beside")
+    ap.add_argument("--feeds", action="store_true", help="re-feed the windows at each input quality (needs the tracks)")
+    ap.add_argument("--stability", action="store_true", help="perturbation and consecutive-prediction stability")
+    ap.add_argument("--candidate", default="mtp_m5", help="the model the targets are checked for")
     ap.add_argument("--out", type=Path, default=Path("reports"))
     ap.add_argument("--max-samples", type=int, default=None)
+    ap.add_argument("--max-feed-samples", type=int, default=3000)
     ap.add_argument("--drive-side", choices=("model", "right", "left", "none"), default="model",
                     help="traffic side the models are fed (other-side sites mirrored, as the service does): 'model' = "
                          "each model's own (ONNX metadata, checkpoint config); 'none' = every sample as rendered")
@@ -318,11 +437,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             ap.error(f"--model {spec!r} must be NAME=PATH")
         models[name] = Path(path)
     side = None if args.drive_side == "none" else args.drive_side
-    res = evaluate(args.data, args.preset, models, args.out, args.max_samples, drive_side=side)
-    for r in res["rows"]:
-        print(f"{r['method']:18s} minADE {r['minADE']:.3f}  minFDE {r['minFDE']:.3f}  miss {r['miss_rate']:.3f}  "
-              f"brier {r['brier_minFDE']:.3f}  offroad raw {r['offroad_modes_raw']:.2%} filtered {r['offroad_modes_filtered']:.2%}")
-    print(json.dumps(res["checks"], indent=2))
+    res = evaluate(args.data, args.preset, models, args.out, args.max_samples, drive_side=side, real=args.real,
+                   feeds=args.feeds, stability=args.stability, max_feed_samples=args.max_feed_samples,
+                   candidate=args.candidate)
+    for key in ("test", "real"):
+        for r in res.get(key, {}).get("rows", []):
+            print(f"{key:4s} {r['method']:18s} minADE {r['minADE']:.3f}  minFDE {r['minFDE']:.3f}  miss {r['miss_rate']:.3f}  "
+                  f"/EKF {r['over_ekf_minADE']:.3f}")
+    print(json.dumps(res["checks"], indent=1))
     return 0
 
 

@@ -7,9 +7,10 @@ horizon, modes, training-data identity, evaluation figures), ``onnx.checker``, t
 file with :func:`service.model.load_model` — exactly as the service will — and check that
 onnxruntime and torch agree on test samples (max abs difference ≤ 1e-4 m).
 
-``--int8 PATH`` also writes a static QDQ int8 model (uint8 activations, int8 weights,
-calibrated on training rasters) and reports its speed-up and minADE change; it replaces the
-default file only if minADE worsens by less than 2 % and it is faster (``--promote-int8``).
+``--int8 PATH`` tries int8 variants (dynamic; static QDQ per-channel; the same leaving the first and the
+depthwise convolutions in float) and writes the best one to PATH only if it is at least 1.5× faster at batch
+16 with less than 2 % minADE loss; otherwise no int8 file exists (a rejected model does not ship). The
+service's default stays the fp32 file.
 
 Example::
 
@@ -40,6 +41,25 @@ from service.model import LoadedModel, ModelMetadata, attach_metadata, load_mode
 from service.raster import RasterSpec
 
 PARITY_TOL_M = 1e-4
+
+
+def evaluation_summary(ev: dict[str, Any]) -> dict[str, Any]:
+    """The part of ``python -m model_export.evaluate``'s result that travels in the model file: Table 1 rows per
+    set (test sites, real-geometry set), the target checks and the fleet-feed ratios."""
+    keep = ("method", "modes", "samples", "minADE", "minFDE", "miss_rate", "over_ekf_minADE", "waymo_miss_rate_6s",
+            "soft_mAP_6s", "brier_minFDE", "ece", "junction_coverage")
+    out: dict[str, Any] = {"miss_threshold_m": ev.get("miss_threshold_m", 2.0), "raster_preset": ev.get("raster_preset")}
+    for key in ("test", "real"):
+        if key in ev:
+            out[key] = {"sites": len(ev[key]["sites"]), "dataset_hash": ev[key]["dataset_hash"],
+                        "rows": [{k: r.get(k) for k in keep} for r in ev[key]["rows"]]}
+        fc = ev.get(f"feeds_{key}")
+        if fc:
+            out[f"feeds_{key}"] = {m: {c: round(v["over_clean"], 4) for c, v in d.items()} for m, d in fc["methods"].items()}
+    if "rows" in ev and "test" not in ev:  # an evaluation.json written before the sets were split out
+        out["test"] = {"rows": [{k: r.get(k) for k in keep} for r in ev["rows"]]}
+    out["checks"] = {k: {"value": v["value"], "met": v["met"]} for k, v in ev.get("checks", {}).items()}
+    return out
 
 
 def export_onnx(model: MTPNet, path: Path, spec: RasterSpec, opset: int = 17) -> None:
@@ -124,25 +144,48 @@ class _Calib:
         self.it = iter(self.batches)
 
 
-def quantize_int8(plain_fp32: Path, out_plain: Path, calib: SampleSet, n_calib: int = 512) -> None:
-    """Static QDQ int8 (uint8 activations, int8 weights), calibrated on training rasters."""
+#: int8 variants tried (issue 13): name → (kind, what is left in float besides the output layer).
+INT8_VARIANTS: dict[str, tuple[str, str]] = {
+    "dynamic": ("dynamic", "output layer"),
+    "qdq_per_channel": ("static", "output layer"),
+    "qdq_per_channel_skip_first_and_depthwise": ("static", "output layer, first convolution, depthwise convolutions"),
+}
+INT8_MIN_SPEEDUP = 1.5
+INT8_MAX_ADE_LOSS = 0.02
+
+
+def quantize_int8(plain_fp32: Path, out_plain: Path, calib: SampleSet, n_calib: int = 512,
+                  variant: str = "qdq_per_channel") -> dict[str, Any]:
+    """One of :data:`INT8_VARIANTS`: dynamic (int8 weights, activations quantized at run time) or static QDQ
+    (uint8 activations calibrated on training rasters, int8 per-channel weights). The last Gemm (metres and
+    logits) and everything after it stay float, so the outputs keep their precision. Returns its description."""
     import onnx
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_dynamic, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
+    kind, kept = INT8_VARIANTS[variant]
     with tempfile.TemporaryDirectory() as d:
         pre = Path(d) / "pre.onnx"
         quant_pre_process(str(plain_fp32), str(pre), skip_symbolic_shape=True)
-        # Only the backbone and the hidden layer are quantized: the last Gemm (metres and logits)
-        # and everything after it (scale, reshape, softmax) stay float, so the outputs keep
-        # their precision and the probabilities still sum to 1.
-        gemms = [n.name for n in onnx.load(str(pre)).graph.node if n.op_type == "Gemm"]
-        quantize_static(
-            str(pre), str(out_plain), _Calib(calib, n_calib), quant_format=QuantFormat.QDQ,
-            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-            calibrate_method=CalibrationMethod.MinMax, op_types_to_quantize=["Conv", "Gemm"],
-            nodes_to_exclude=gemms[-1:],
-        )
+        nodes = onnx.load(str(pre)).graph.node
+        gemms = [n.name for n in nodes if n.op_type == "Gemm"]
+        exclude = gemms[-1:]
+        if variant == "qdq_per_channel_skip_first_and_depthwise":
+            convs = [n for n in nodes if n.op_type == "Conv"]
+            depthwise = [n.name for n in convs if any(a.name == "group" and a.i > 1 for a in n.attribute)]
+            exclude += [convs[0].name, *depthwise]
+        if kind == "dynamic":
+            quantize_dynamic(str(pre), str(out_plain), weight_type=QuantType.QInt8, per_channel=True,
+                             op_types_to_quantize=["Conv", "Gemm"], nodes_to_exclude=exclude)
+        else:
+            quantize_static(
+                str(pre), str(out_plain), _Calib(calib, n_calib), quant_format=QuantFormat.QDQ,
+                activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+                calibrate_method=CalibrationMethod.MinMax, op_types_to_quantize=["Conv", "Gemm"], nodes_to_exclude=exclude,
+            )
+    return {"variant": variant, "method": kind, "weights": "int8 per-channel",
+            "activations": "uint8, 512 training rasters, MinMax" if kind == "static" else "quantized at run time",
+            "kept_float": kept, "nodes_excluded": len(exclude)}
 
 
 def time_model(lm: LoadedModel, spec: RasterSpec, batch: int, repeats: int = 30) -> float:
@@ -160,6 +203,49 @@ def time_model(lm: LoadedModel, spec: RasterSpec, batch: int, repeats: int = 30)
     return float(np.median(ts))
 
 
+def try_int8(model: MTPNet, plain: Path, work: Path, train: SampleSet, test: SampleSet, spec: RasterSpec,
+             meta_args: dict[str, Any], out: Path, fp_ade: float, fp_b16: float) -> dict[str, Any]:
+    """Every :data:`INT8_VARIANTS` against the fp32 model on the test split. The best variant that is at least
+    ``INT8_MIN_SPEEDUP``× faster at batch 16 with less than ``INT8_MAX_ADE_LOSS`` minADE loss is written to
+    ``out``; if none is, no int8 file is written and an old one at ``out`` is removed (a rejected model does not
+    ship)."""
+    gt = test.arrays["future"].astype(np.float64)
+    tried: list[dict[str, Any]] = []
+    best: tuple[float, Path, dict[str, Any]] | None = None
+    for variant in INT8_VARIANTS:
+        qplain = work / f"{variant}.onnx"
+        try:
+            desc = quantize_int8(plain, qplain, train, variant=variant)
+            qlm = write_model(qplain, work / f"{variant}.meta.onnx", build_metadata(
+                model, spec, test.meta, name=meta_args["name"] + "-int8", version=meta_args["version"],
+                evaluation=meta_args["evaluation"], quantization=desc, train_extra=meta_args["train_extra"],
+                drive_side=meta_args["drive_side"]))
+        except Exception as e:  # noqa: BLE001 — a variant onnxruntime cannot build or run is reported, not fatal
+            tried.append({"variant": variant, "error": f"{type(e).__name__}: {e}"[:300]})
+            continue
+        q_traj, _ = onnx_predict(qlm, test)
+        q_ade = float(metrics.min_ade(q_traj, gt).mean())
+        q16 = 16 / time_model(qlm, spec, 16)
+        row = {"variant": variant, **desc, "min_ade_test": q_ade, "min_ade_change": (q_ade - fp_ade) / fp_ade,
+               "throughput_b16": q16, "speedup_b16": q16 / fp_b16, "latency_ms_b1": time_model(qlm, spec, 1) * 1e3}
+        row["passes"] = row["speedup_b16"] >= INT8_MIN_SPEEDUP and row["min_ade_change"] < INT8_MAX_ADE_LOSS
+        print(f"int8 {variant}: minADE {fp_ade:.3f} → {q_ade:.3f} m ({row['min_ade_change']:+.1%}), "
+              f"×{row['speedup_b16']:.2f} at batch 16: {'passes' if row['passes'] else 'rejected'}")
+        tried.append(row)
+        if row["passes"] and (best is None or row["speedup_b16"] > best[0]):
+            best = (row["speedup_b16"], work / f"{variant}.meta.onnx", row)
+    result: dict[str, Any] = {"rule": f"at least {INT8_MIN_SPEEDUP}x faster at batch 16 and less than "
+                                      f"{INT8_MAX_ADE_LOSS:.0%} minADE loss", "tried": tried}
+    if best is not None:
+        shutil.copyfile(best[1], out)
+        result.update(shipped=str(out), variant=best[2]["variant"])
+    else:
+        if out.exists():
+            out.unlink()
+        result.update(shipped=None)
+    return result
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m model_export.export", description="Checkpoint → ONNX with metadata.")
     ap.add_argument("--checkpoint", required=True, type=Path)
@@ -169,8 +255,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--version", default=time.strftime("%Y.%m.%d"))
     ap.add_argument("--evaluation", type=Path, help="reports/evaluation.json: its figures go into the metadata")
     ap.add_argument("--parity-samples", type=int, default=256)
-    ap.add_argument("--int8", type=Path, help="also write a static int8 QDQ model here")
-    ap.add_argument("--promote-int8", action="store_true", help="make the int8 file the default if it passes the 2 %% rule")
+    ap.add_argument("--int8", type=Path, help="try the int8 variants; write the best passing one here (none: no file)")
     ap.add_argument("--report", type=Path, default=Path("reports/export.json"))
     ap.add_argument("--drive-side", choices=("right", "left"), default=None,
                     help="the traffic side the service feeds the model (default: the checkpoint's own); for a checkpoint "
@@ -189,8 +274,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     name = args.name or f"mtp-m{cfg.modes}-{spec.name}"
     evaluation: dict[str, Any] = {}
     if args.evaluation and args.evaluation.exists():
-        ev = json.loads(args.evaluation.read_text())
-        evaluation = {"split": "test", "rows": ev.get("rows", []), "miss_threshold_m": ev.get("miss_threshold_m", 2.0)}
+        evaluation = evaluation_summary(json.loads(args.evaluation.read_text()))
     train_extra: dict[str, Any] = {k: extra[k] for k in ("epoch", "best_val", "train_config") if k in extra}
     report: dict[str, Any] = {"checkpoint": str(args.checkpoint), "name": name}
     with tempfile.TemporaryDirectory() as d:
@@ -212,30 +296,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 "latency_ms_b32": time_model(lm, spec, 32) * 1e3, "threads": 2}})
         report["fp32"]["throughput_b16"] = 16 / time_model(lm, spec, 16)
         if args.int8:
-            qplain = Path(d) / "int8.onnx"
-            quantize_int8(plain, qplain, train)
-            qmeta = build_metadata(model, spec, test.meta, name=name + "-int8", version=args.version, evaluation=evaluation,
-                                   quantization={"method": "static QDQ", "activations": "uint8", "weights": "int8 per-channel",
-                                                 "calibration": "512 training rasters, MinMax",
-                                                 "quantized_ops": "Conv, hidden Gemm; output layer float"}, train_extra=train_extra,
-                                   drive_side=side)
-            qlm = write_model(qplain, args.int8, qmeta)
-            q_traj, _ = onnx_predict(qlm, test)
-            q_ade = float(metrics.min_ade(q_traj, gt).mean())
-            q16 = 16 / time_model(qlm, spec, 16)
-            change = (q_ade - fp_ade) / fp_ade
-            report["int8"] = {"path": str(args.int8), "bytes": args.int8.stat().st_size, "min_ade_test": q_ade,
-                              "min_ade_change": change, "throughput_b16": q16,
-                              "speedup_b16": q16 / report["fp32"]["throughput_b16"],
-                              "latency_ms_b1": time_model(qlm, spec, 1) * 1e3, "latency_ms_b32": time_model(qlm, spec, 32) * 1e3}
-            passes = change < 0.02 and report["int8"]["speedup_b16"] > 1.0
-            report["int8"]["passes_2pct_rule"] = passes
-            print(f"int8: minADE {fp_ade:.3f} → {q_ade:.3f} m ({change:+.1%}), speed-up at batch 16 ×{report['int8']['speedup_b16']:.2f}")
-            if passes and args.promote_int8:
-                shutil.copyfile(args.int8, args.out)
-                report["default"] = "int8"
-            else:
-                report["default"] = "fp32"
+            report["int8"] = try_int8(model, plain, Path(d), train, test, spec, meta_args={
+                "name": name, "version": args.version, "evaluation": evaluation, "train_extra": train_extra,
+                "drive_side": side}, out=args.int8, fp_ade=fp_ade, fp_b16=report["fp32"]["throughput_b16"])
+            report["default"] = "fp32"
     args.report.parent.mkdir(parents=True, exist_ok=True)
     args.report.write_text(json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))

@@ -32,8 +32,8 @@ from service.raster import DEFAULT_PRESET
 
 DEFAULT_SITES = 300
 DEFAULT_DURATION_S = 40.0
-DEFAULT_DEGRADED_SHARE = 0.15  # with the drivers' moods, puts the EKF's 6-s error near real mine data's
-GENERATOR_VERSION = "2"  # 2: sites split by drive side (stratified)
+DEFAULT_DEGRADED_SHARE = 0.3  # the share of histories degraded as fleet feeds send them (model_export/feeds.py)
+GENERATOR_VERSION = "3"  # 3: sub-pixel rasters (cpu96v2), windowed derivatives, 30 % degraded feeds
 
 
 def site_ids(n: int, seed: int) -> list[tuple[str, int]]:

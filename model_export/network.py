@@ -77,6 +77,9 @@ class ModelConfig:
     target_scale_m: float = 1.0
     last_channel: int = 1280
     drive_side: str | None = None  # traffic side it is trained for / fed (service.drive_side); None: as rendered
+    #: probabilities = softmax(logits / T); 1 while training, fitted on the validation split afterwards
+    #: (``python -m model_export.calibrate``) so a top probability of p is right about p of the time
+    logit_temperature: float = 1.0
 
     def __post_init__(self) -> None:
         self.state_mean = tuple(float(v) for v in self.state_mean)  # type: ignore[assignment]
@@ -101,6 +104,8 @@ class ModelConfig:
             raise ValueError(f"state_std must be finite and > 0, got {self.state_std!r}")
         if not (math.isfinite(self.target_scale_m) and self.target_scale_m > 0):
             raise ValueError(f"target_scale_m must be finite and > 0, got {self.target_scale_m!r}")
+        if not (math.isfinite(self.logit_temperature) and 0.05 <= self.logit_temperature <= 20.0):
+            raise ValueError(f"logit_temperature must be within [0.05, 20], got {self.logit_temperature!r}")
         if self.drive_side not in (None, "right", "left"):
             raise ValueError(f"drive_side must be 'right', 'left' or None, got {self.drive_side!r}")
 
@@ -264,7 +269,7 @@ class MTPNet(nn.Module):
         n_traj = cfg.modes * cfg.horizon_steps * 2
         traj = out[:, :n_traj].reshape(-1, cfg.modes, cfg.horizon_steps, 2) * self.target_scale
         logits = out[:, n_traj:]
-        probs = torch.softmax(logits, dim=1)
+        probs = torch.softmax(logits / cfg.logit_temperature if cfg.logit_temperature != 1.0 else logits, dim=1)
         return traj, logits, probs
 
 

@@ -61,10 +61,15 @@ def render_network_png(site: Any, tracks: dict[str, np.ndarray] | None, path: Pa
 
 
 def build(maps: Path, out: Path, *, duration_s: float = 900.0, n_vehicles: int = 16, seed: int = 0,
-          preset: str = DEFAULT_PRESET, progress: bool = True) -> dict[str, Any]:
-    """Simulate driving on every map of ``maps`` and cut an all-``test`` sample set; returns the manifest."""
+          preset: str = DEFAULT_PRESET, progress: bool = True, degraded_share: float | None = None) -> dict[str, Any]:
+    """Simulate driving on every map of ``maps`` and cut an all-``test`` sample set; returns the manifest.
+
+    ``degraded_share`` (default: the generator's, so the set is fed like the generated test split) of the
+    histories are degraded as fleet feeds send them (:mod:`model_export.feeds`)."""
     from tqdm import tqdm
 
+    from model_export.feeds import FeedMix
+    from model_export.generate import DEFAULT_DEGRADED_SHARE
     from model_export.world.driving import simulate_site
     from model_export.world.from_map import network_summary, site_from_map
     from model_export.world.tracks_io import read_tracks, write_tracks
@@ -89,10 +94,12 @@ def build(maps: Path, out: Path, *, duration_s: float = 900.0, n_vehicles: int =
     cols_read = read_tracks(tracks_path, projections={k: v.projection for k, v in loaded.items()})
     files = sorted(maps_out.glob("*.geojson"))
     dataset_hash = content_hash([tracks_path, *files], {"realgeom": VERSION, "seed": seed})
-    meta = build_samples(cols_read, maps_out, out / "samples", preset=preset, seed=seed, cfg=ExtractConfig(),
+    share = DEFAULT_DEGRADED_SHARE if degraded_share is None else degraded_share
+    meta = build_samples(cols_read, maps_out, out / "samples", preset=preset, seed=seed,
+                         cfg=ExtractConfig(feeds=FeedMix(share=share), feed_seed=seed),
                          dataset_hash=dataset_hash, progress=progress, all_in="test")
     manifest = {"kind": "real-geometry evaluation set", "version": VERSION, "seed": seed, "duration_s": duration_s,
-                "vehicles_per_site": n_vehicles, "sites": sorted(sites), "networks": networks,
+                "vehicles_per_site": n_vehicles, "degraded_share": share, "sites": sorted(sites), "networks": networks,
                 "track_rows": int(len(tracks["t"])), "content_hash": dataset_hash, "counts": meta["counts"],
                 "samples": {preset: f"samples/{preset}"}, "build_seconds": round(time.perf_counter() - t0, 1)}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
@@ -108,9 +115,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--vehicles", type=int, default=16, help="vehicles per site")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--preset", default=DEFAULT_PRESET)
+    ap.add_argument("--degraded-share", type=float, default=None,
+                    help="share of histories degraded as fleet feeds send them (default: the generator's)")
     args = ap.parse_args(argv)
     m = build(args.maps, args.out, duration_s=args.duration_s, n_vehicles=args.vehicles, seed=args.seed,
-              preset=args.preset)
+              preset=args.preset, degraded_share=args.degraded_share)
     print(json.dumps({k: m[k] for k in ("sites", "networks", "counts", "build_seconds")}, indent=2))
     return 0
 

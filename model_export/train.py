@@ -45,7 +45,7 @@ import numpy.typing as npt
 import torch
 from tqdm import tqdm
 
-from model_export import metrics
+from model_export import distributed, metrics
 from model_export.loss import mtp_loss
 from model_export.network import ModelConfig, MTPNet, build_model, count_parameters, load_checkpoint, save_checkpoint
 from model_export.samples import SampleSet, model_inputs
@@ -82,6 +82,7 @@ class TrainConfig:
     progress: bool = True
     raster_preset: str | None = None  # None: whatever the data folder holds; else must match
     drive_side: str | None = None  # "right"/"left": train on that traffic side, other-side sites mirrored
+    device: str = "cpu"  # "cpu" or "cuda"; under torchrun one process per device (model_export.distributed)
 
     def __post_init__(self) -> None:
         if self.modes < 1:
@@ -180,14 +181,15 @@ def predict(
     side = model.config.drive_side if drive_side == "model" else drive_side
     mirror = ds.mirror_mask(side)
     n = len(ds) if max_samples is None else min(len(ds), max_samples)
+    dev = next(model.parameters()).device
     trajs, probs = [], []
     for i in range(0, n, batch):
         idx = np.arange(i, min(i + batch, n))
         r, s, mask = model_inputs(ds, idx, mirror)
-        t, _, p = model(torch.from_numpy(r), torch.from_numpy(s))
-        tn = t.numpy()
+        t, _, p = model(torch.from_numpy(r).to(dev), torch.from_numpy(s).to(dev))
+        tn = t.cpu().numpy()
         trajs.append(mirror_agent_xy(tn, mask) if mask is not None else tn)
-        probs.append(p.numpy())
+        probs.append(p.cpu().numpy())
     model.train(was_training)
     m, h = model.config.modes, model.config.horizon_steps
     if not trajs:
@@ -221,10 +223,13 @@ def lr_at(progress: float, cfg: TrainConfig) -> float:
 
 
 class _Log:
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, enabled: bool = True) -> None:
         self.path = path
+        self.enabled = enabled  # under torchrun only rank 0 writes
 
     def write(self, record: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
         with self.path.open("a") as f:
             f.write(json.dumps(record, default=float) + "\n")
 
@@ -261,9 +266,17 @@ def _model_config(cfg: TrainConfig, train: SampleSet) -> ModelConfig:
 def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     """Train per ``cfg``; returns a summary (epochs, steps, elapsed_s, best val metrics, paths)."""
     torch.set_num_threads(cfg.threads)
+    ranks = distributed.setup(cfg.device)
+    try:
+        return _train(cfg, resume, ranks)
+    finally:
+        distributed.teardown(ranks)
+
+
+def _train(cfg: TrainConfig, resume: bool, ranks: distributed.Ranks) -> dict[str, Any]:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    log = _Log(out / "log.jsonl")
+    log = _Log(out / "log.jsonl", enabled=ranks.main)
     train_ds = SampleSet.load(cfg.data, "train")
     val_ds = SampleSet.load(cfg.data, "val")
     if cfg.raster_preset is not None and cfg.raster_preset != train_ds.spec.name:
@@ -292,8 +305,10 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         torch.manual_seed(cfg.seed)
         mcfg = _model_config(cfg, train_ds)
         model = build_model(mcfg)
+    model.to(ranks.device)
     model.set_channels_last(cfg.channels_last)
     model.train()
+    stepper = distributed.wrap(model, ranks)  # DDP under torchrun: averages the gradients of every rank
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     if resume:
         opt.load_state_dict(extra["optimizer"])
@@ -326,6 +341,8 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
             "n_val": len(val_ds),
             "parameters": count_parameters(model),
             "steps_per_epoch": steps_per_epoch,
+            "ranks": ranks.world,
+            "device": str(ranks.device),
             "epoch": epoch,
             "step": step,
             "elapsed_s": elapsed_s,
@@ -355,8 +372,9 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
             lr = lr_at(progress(), cfg)
             for g in opt.param_groups:
                 g["lr"] = lr
-            raster, state, future = get_batch(train_ds, idx, mirror)
-            traj, logits, _ = model(raster, state)
+            mine = idx[ranks.rank :: ranks.world]  # this rank's slice of the global batch
+            raster, state, future = (t.to(ranks.device) for t in get_batch(train_ds, mine, mirror))
+            traj, logits, _ = stepper(raster, state)
             res = mtp_loss(traj, logits, future, cfg.alpha, cfg.angle_threshold_deg, cfg.stationary_m)
             opt.zero_grad(set_to_none=True)
             res.loss.backward()
@@ -365,13 +383,13 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
             opt.step()
             step += 1
             n_batches += 1
-            n_samples += len(idx)
+            n_samples += len(idx)  # the global batch: every rank trains on its slice of it
             sums["loss"] += res.loss.item()
             sums["class_loss"] += res.class_loss.item()
             sums["regression_loss"] += res.regression_loss.item()
             elapsed_s += time.perf_counter() - t0
             bar.set_postfix(loss=f"{res.loss.item():.3f}", ade=f"{res.regression_loss.item():.2f}", lr=f"{lr:.1e}")
-            if budget_s is not None and elapsed_s >= budget_s:
+            if budget_s is not None and distributed.any_rank(elapsed_s >= budget_s, ranks):
                 partial = n_batches < steps_per_epoch
                 stop_reason = "budget"
                 break
@@ -381,7 +399,7 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         bar.close()
         train_s = time.perf_counter() - t_epoch
         t_val = time.perf_counter()
-        val = evaluate(model, val_ds, cfg.val_batch, cfg.max_val_samples) if len(val_ds) else {}
+        val = evaluate(model, val_ds, cfg.val_batch, cfg.max_val_samples) if len(val_ds) and ranks.main else {}
         val_s = time.perf_counter() - t_val
         elapsed_s += val_s
         epoch += 1
@@ -416,10 +434,12 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
             "data_hash": _data_hash(train_ds),
             "torch_rng": torch.get_rng_state(),
         }
-        save_checkpoint(last, model, **extra)
-        if improved or not (out / "best.pt").exists():
-            save_checkpoint(out / "best.pt", model, **extra)
-        if cfg.progress:
+        if ranks.main:
+            save_checkpoint(last, model, **extra)
+            if improved or not (out / "best.pt").exists():
+                save_checkpoint(out / "best.pt", model, **extra)
+        distributed.barrier(ranks)
+        if cfg.progress and ranks.main:
             print(
                 f"epoch {epoch}{' (partial)' if partial else ''}: loss {record['train_loss']:.3f} "
                 f"val minADE {val.get('min_ade', float('nan')):.3f} minFDE {val.get('min_fde', float('nan')):.3f} "
@@ -438,6 +458,12 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         "stop_reason": stop_reason or "epochs",
         "out": str(out),
     }
+    if ranks.distributed:
+        digest = distributed.digests(model, ranks)
+        summary.update(ranks=ranks.world, ranks_identical=len(set(digest)) == 1, weights_sha256=digest[0])
+        if not summary["ranks_identical"]:
+            log.write({"event": "end", **summary})
+            raise RuntimeError(f"DDP replicas diverged: weight digests {digest}")
     log.write({"event": "end", **summary})
     return summary
 
@@ -468,6 +494,8 @@ def _parse(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
                     help="train for this traffic side: samples from other-side sites are mirrored (service.drive_side)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    ap.add_argument("--device", choices=("cpu", "cuda"), default=d.device,
+                    help="cpu (gloo under torchrun) or cuda (nccl under torchrun, one GPU per process)")
     a = ap.parse_args(argv)
     cfg = TrainConfig(
         data=a.data,
@@ -491,6 +519,7 @@ def _parse(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
         progress=not a.no_progress,
         raster_preset=a.preset,
         drive_side=a.drive_side,
+        device=a.device,
     )
     return cfg, bool(a.resume)
 

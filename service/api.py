@@ -116,6 +116,7 @@ class AppState:
                 log.error("map reload failed; the loaded maps keep serving",
                           extra={"trigger": trigger, "error": str(exc), "sites": sorted(predictor.sites)})
                 raise ReloadFailed(f"map reload failed, the loaded maps keep serving: {exc}") from None
+            await asyncio.to_thread(predictor.prepare_sites, sites)  # raster tables off the event loop
             old = sorted(predictor.sites)
             predictor.replace_sites(sites)
             took = time.perf_counter() - t0

@@ -156,10 +156,27 @@ def _unwrap(heading: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     return np.asarray(np.unwrap(heading), dtype=np.float64)
 
 
-def _derive(values: npt.NDArray[np.float64], t: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    if values.shape[0] < 2:
+#: Derived accel / yaw rate: the slope of a least-squares line through the states of the last
+#: ``DERIVE_WINDOW_S`` seconds up to each state. A two-point difference of 1 Hz GNSS course (0.02 rad noise)
+#: has ~0.03 rad/s of noise, which bends a 6-s constant-turn extrapolation by metres; the fit averages it down.
+DERIVE_WINDOW_S = 2.0
+
+
+def _derive(values: npt.NDArray[np.float64], t: npt.NDArray[np.float64],
+            window_s: float = DERIVE_WINDOW_S) -> npt.NDArray[np.float64]:
+    """d(values)/dt at each state: least-squares slope over the trailing ``window_s`` (≥ 2 states)."""
+    n = values.shape[0]
+    if n < 2:
         return np.zeros_like(values)
-    return np.asarray(np.gradient(values, t), dtype=np.float64)
+    out = np.empty(n, dtype=np.float64)
+    start = np.searchsorted(t, t - window_s - 1e-9, side="left")
+    for i in range(n):
+        j = min(int(start[i]), i - 1) if i > 0 else 0
+        k = i + 1 if i > 0 else 2  # the first state: the slope to the next one
+        tt, vv = t[j:k], values[j:k]
+        dt = tt - tt.mean()
+        out[i] = float(np.dot(dt, vv - vv.mean()) / np.dot(dt, dt))
+    return out
 
 
 def resample(

@@ -71,10 +71,13 @@ class Bitmap:
     x0_m: float
     y_top_m: float
     pixel_size_m: float
+    #: the mask box-filtered to a raster's pixel size, by (raster pixel / bitmap pixel), filled on first use
+    #: (``service.raster.coverage_bitmap``)
+    coverage: dict[float, npt.NDArray[np.uint8]] = field(default_factory=dict, repr=False, compare=False, hash=False)
 
     @property
     def nbytes(self) -> int:
-        return int(self.mask.nbytes)
+        return int(self.mask.nbytes + sum(a.nbytes for a in self.coverage.values()))
 
     def site_to_pixel(self) -> npt.NDArray[np.float64]:
         """3x3: site frame (m) → continuous bitmap coordinates (col, row)."""

@@ -48,7 +48,7 @@ from service.history import MAX_SPEED_MPS, HistoryError, ResampledHistory, resam
 from service.maps import SiteMap, load_maps_dir
 from service.metrics import ServiceMetrics
 from service.model import LoadedModel, future_times, load_model
-from service.raster import rasterize_batch
+from service.raster import prepare_site, rasterize_batch
 from service.render import draw_modes, encode_png
 from service.schemas import (
     MAX_ABS_ACCEL_MPS2,
@@ -292,9 +292,13 @@ class Predictor:
         self.metrics.batches.inc()
 
     def warm_up(self) -> float:
-        """Blocking: warm-up inferences at batch 1 and at the maximum batch. Returns seconds."""
+        """Blocking: the sites' raster tables (:func:`service.raster.prepare_site`), then warm-up inferences at
+        batch 1 and at the maximum batch. Returns seconds."""
+        t0 = time.perf_counter()
+        self.prepare_sites(self.sites)
         sizes = (1, self.settings.max_batch_agents) if self.settings.max_batch_agents > 1 else (1,)
-        return self.model.warmup(self.settings.warmup_runs, sizes)
+        self.model.warmup(self.settings.warmup_runs, sizes)
+        return time.perf_counter() - t0
 
     def start(self) -> None:
         self.batcher.start()
@@ -462,6 +466,11 @@ class Predictor:
             warnings=warnings, mirrored=mirrored,
         )
         return prepared, ticket
+
+    def prepare_sites(self, sites: dict[str, SiteMap]) -> None:
+        """Blocking: what rasterizing each site with the model's spec needs (run off the event loop)."""
+        for site in sites.values():
+            prepare_site(site, self.spec)
 
     def replace_sites(self, sites: dict[str, SiteMap]) -> None:
         """Serve ``sites`` from now on (one reference swap: requests already prepared keep their old SiteMap)."""

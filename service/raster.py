@@ -11,6 +11,17 @@ Pixel geometry: image coordinates (u right, v down) are continuous, pixel (r, c)
 u ∈ [c, c+1), v ∈ [r, r+1). Agent frame (x forward, y left, metres) maps to
 ``u = u0 − y / pixel_size_m`` and ``v = v0 − x / pixel_size_m`` with
 ``(u0, v0) = (agent_px[0], size_px − agent_px[1])``.
+
+Two versions of the drawing (``RasterSpec.version``, part of the model file):
+
+* **1 — hard pixels.** The map is thresholded at half coverage; a box lights the pixels whose
+  centres it covers. A pose change of a millimetre can flip whole edge pixels.
+* **2 — sub-pixel.** Every pixel holds the fraction of it that is drivable and each box is
+  composited with its fractional coverage, so a pose change of 1 cm or 1 mrad changes the
+  image by about that fraction. The map's coverage comes from the site bitmap box-filtered
+  to the raster's pixel size (computed once per site and pixel size) and sampled bilinearly;
+  a box's coverage of a pixel is the exact overlap of the box with a pixel-sized square
+  centred on the pixel and aligned with the box (separable, closed form).
 """
 
 from __future__ import annotations
@@ -26,7 +37,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 if TYPE_CHECKING:
     from service.history import ResampledHistory
-    from service.maps import SiteMap
+    from service.maps import Bitmap, SiteMap
 
 
 class RasterSpec(BaseModel):
@@ -43,6 +54,8 @@ class RasterSpec(BaseModel):
     history_steps: int = Field(ge=1, le=50, description="k, states on the history grid incl. the newest.")
     history_step_s: float = Field(gt=0.0, le=10.0, description="Spacing of the history grid in seconds.")
     fade_delta: float = Field(ge=0.0, le=1.0, description="Brightness drop per step back (paper δ = 0.1).")
+    version: int = Field(default=1, ge=1, le=2,
+                         description="Drawing: 1 = hard pixels (thresholded), 2 = sub-pixel fractional coverage.")
 
     @model_validator(mode="after")
     def _agent_inside(self) -> "RasterSpec":
@@ -80,9 +93,10 @@ class RasterSpec(BaseModel):
         return np.stack([(v0 - q[..., 1]) * self.pixel_size_m, (u0 - q[..., 0]) * self.pixel_size_m], axis=-1)
 
 
-def _preset(name: str, size_px: int, pixel_size_m: float) -> RasterSpec:
+def _preset(name: str, size_px: int, pixel_size_m: float, version: int = 1) -> RasterSpec:
     return RasterSpec(
         name=name,
+        version=version,
         size_px=size_px,
         pixel_size_m=pixel_size_m,
         agent_px=(size_px / 2.0, size_px / 4.0),
@@ -99,8 +113,12 @@ PRESETS: dict[str, RasterSpec] = {
     "cpu96": _preset("cpu96", 96, 1.0),
     "cpu128": _preset("cpu128", 128, 0.75),
     "cpu112": _preset("cpu112", 112, 0.875),
+    # version 2 (sub-pixel) of the same windows
+    "paperv2": _preset("paperv2", 1200, 0.1, version=2),
+    "cpu96v2": _preset("cpu96v2", 96, 1.0, version=2),
+    "cpu128v2": _preset("cpu128v2", 128, 0.75, version=2),
 }
-DEFAULT_PRESET = "cpu96"
+DEFAULT_PRESET = "cpu96v2"
 
 
 def get_preset(name: str) -> RasterSpec:
@@ -148,12 +166,46 @@ def _raster_pose_matrices(
     return site_from_raster, raster_from_site
 
 
+def _box_kernel(width_px: float) -> npt.NDArray[np.float32]:
+    """1-D weights of a box of ``width_px`` bitmap pixels centred on a pixel centre (fractional end taps)."""
+    half = 0.5 * width_px
+    n = int(math.ceil(half - 0.5))
+    j = np.arange(-n, n + 1, dtype=np.float64)
+    w = np.clip(np.minimum(j + 0.5, half) - np.maximum(j - 0.5, -half), 0.0, None)
+    return (w / w.sum()).astype(np.float32).reshape(1, -1)
+
+
+def coverage_bitmap(bitmap: "Bitmap", pixel_size_m: float) -> npt.NDArray[np.uint8]:
+    """The site bitmap box-filtered to ``pixel_size_m`` squares: each bitmap pixel holds the drivable share
+    (0–255) of a ``pixel_size_m`` square centred on it. Computed once per (bitmap, pixel size) and kept."""
+    key = round(pixel_size_m / bitmap.pixel_size_m, 6)
+    cached = bitmap.coverage.get(key)
+    if cached is not None:
+        return cached
+    k = _box_kernel(key)
+    out = np.asarray(cv2.sepFilter2D(bitmap.mask, cv2.CV_8U, k, k, borderType=cv2.BORDER_CONSTANT), dtype=np.uint8)
+    bitmap.coverage[key] = out
+    return out
+
+
+def prepare_site(site_map: "SiteMap", spec: RasterSpec) -> None:
+    """Compute what rasterizing ``site_map`` with ``spec`` will need (the v2 coverage bitmap), so the first
+    request does not pay for it. Idempotent."""
+    if spec.version >= 2 and spec.pixel_size_m >= site_map.bitmap.pixel_size_m - 1e-9:
+        coverage_bitmap(site_map.bitmap, spec.pixel_size_m)
+
+
+#: Supersampling factor of the v2 map layer when the raster is finer than the site bitmap (drawn from geometry).
+SUPERSAMPLE = 4
+
+
 def rasterize_map(site_map: "SiteMap", pose: tuple[float, float, float], spec: RasterSpec) -> npt.NDArray[np.uint8]:
     """The static layer: (S, S) uint8, 255 where drivable, for an agent at ``pose`` (site frame).
 
     When ``spec.pixel_size_m`` is at least the site bitmap's pixel size this is a rotated crop
-    of the pre-rendered bitmap (``cv2.warpAffine``, bilinear then thresholded at half); for
-    finer presets the geometry tiles in the window are drawn directly. Outside the site: 0.
+    of the pre-rendered bitmap (``cv2.warpAffine``, bilinear; version 1 thresholds it at half, version 2
+    samples the bitmap's coverage at the raster's pixel size); for finer presets the geometry tiles in
+    the window are drawn directly (version 2 at ``SUPERSAMPLE``× and area-averaged). Outside the site: 0.
     """
     from service.maps import fill_geometry  # local: maps imports nothing from here, avoid a cycle at import
 
@@ -168,25 +220,118 @@ def rasterize_map(site_map: "SiteMap", pose: tuple[float, float, float], spec: R
             [a / q, b / q, (c + 0.5 * (a + b) - bm.x0_m) / q - 0.5],
             [-d / q, -e / q, (bm.y_top_m - f - 0.5 * (d + e)) / q - 0.5],
         ])
+        src = bm.mask if spec.version == 1 else coverage_bitmap(bm, spec.pixel_size_m)
         crop = cv2.warpAffine(
-            bm.mask,
+            src,
             m,
             (size, size),
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=0,
         )
-        cv2.threshold(crop, 127, 255, cv2.THRESH_BINARY, dst=crop)
+        if spec.version == 1:
+            cv2.threshold(crop, 127, 255, cv2.THRESH_BINARY, dst=crop)
         return np.asarray(crop, dtype=np.uint8)
     from shapely.geometry import Polygon
 
     site_from_raster, raster_from_site = _raster_pose_matrices(spec, pose)
     corners = np.array([[0.0, 0.0, 1.0], [size, 0.0, 1.0], [size, size, 1.0], [0.0, size, 1.0]]) @ site_from_raster.T
     window = Polygon(corners[:, :2])
-    mask = np.zeros((size, size), dtype=np.uint8)
+    k = 1 if spec.version == 1 else SUPERSAMPLE
+    draw = raster_from_site if k == 1 else np.diag([float(k), float(k), 1.0]) @ raster_from_site
+    mask = np.zeros((size * k, size * k), dtype=np.uint8)
     for tile in site_map.tiles_in(window):
-        fill_geometry(mask, tile, raster_from_site)
+        fill_geometry(mask, tile, draw)
+    if k > 1:
+        mask = np.asarray(cv2.resize(mask, (size, size), interpolation=cv2.INTER_AREA), dtype=np.uint8)
     return mask
+
+
+#: A history box in image coordinates: (u_centre, v_centre, cos, sin, half_length_px, half_width_px).
+Box = tuple[float, float, float, float, float, float]
+
+
+def _history_boxes(
+    history: "ResampledHistory", vehicle_size_m: tuple[float, float], spec: RasterSpec
+) -> list[Box]:
+    """Per state, oldest first: (u_centre, v_centre, cos, sin, half_length_px, half_width_px) in image coordinates.
+
+    The box's length axis in the image is (−sin, −cos)·(cos, sin) rotated: see :func:`draw_history`.
+    """
+    from service.geometry import site_to_agent_xy
+
+    length_m, width_m = vehicle_size_m
+    x_new, y_new, h_new = history.newest_pose
+    u0, v0 = spec.origin_uv
+    p = spec.pixel_size_m
+    out = []
+    for x, y, heading in zip(history.x.tolist(), history.y.tolist(), history.heading.tolist()):
+        cx, cy = site_to_agent_xy(x, y, x_new, y_new, h_new)  # box centre, agent frame
+        dh = heading - h_new
+        out.append((u0 - cy / p, v0 - cx / p, math.cos(dh), math.sin(dh), 0.5 * length_m / p, 0.5 * width_m / p))
+    return out
+
+
+def _draw_history_hard(image: npt.NDArray[np.uint8], boxes: list[Box], spec: RasterSpec) -> None:
+    shift = 8
+    scale = float(1 << shift)
+    pts = []
+    for uc, vc, c, s, hl, hw in boxes:
+        box = []
+        for lx, ly in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw)):
+            # agent frame offset (c·lx − s·ly, s·lx + c·ly) px → image (u, v) = (−y, −x)
+            du, dv = -(s * lx + c * ly), -(c * lx - s * ly)
+            box.append((round((uc + du - 0.5) * scale), round((vc + dv - 0.5) * scale)))
+        pts.append(box)
+    pts_all = np.array(pts, dtype=np.int32).reshape(-1, 4, 1, 2)  # (n, 4, 1, 2) fixed-point pixels
+    n = len(pts)
+    for i in range(n):
+        b = max(0.0, 1.0 - (n - 1 - i) * spec.fade_delta)  # i = n-1 is the newest box
+        cv2.fillPoly(image, [pts_all[i]], color=(int(round(255 * b)), 0, 0), lineType=cv2.LINE_8, shift=shift)
+
+
+def _overlap_1d(centre: npt.NDArray[np.float32], half: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    """Length of [centre − ½, centre + ½] ∩ [−half, half] (pixel-sized square against a box side)."""
+    a = np.minimum(centre + 0.5, half)
+    a -= np.maximum(centre - 0.5, -half)
+    return np.clip(a, 0.0, 1.0, out=a)
+
+
+def _draw_history_subpixel(image: npt.NDArray[np.uint8], boxes: list[Box], spec: RasterSpec) -> None:
+    """All boxes at once over the patch they cover: α (n, h, w) by the closed form, then the over-compositing
+    oldest → newest in product form: colour = Σᵢ αᵢ·cᵢ·Πⱼ₍ⱼ>ᵢ₎(1 − αⱼ) + below·Πⱼ(1 − αⱼ)."""
+    size = spec.size_px
+    n = len(boxes)
+    if n == 0:
+        return
+    b = np.array(boxes, dtype=np.float32)  # (n, 6): uc, vc, cos, sin, half length, half width (px)
+    reach = np.abs(b[:, 4]) + np.abs(b[:, 5]) + 1.5  # the box's footprint radius with the filter's reach
+    c0 = max(0, int(math.floor(float((b[:, 0] - reach).min()))))
+    r0 = max(0, int(math.floor(float((b[:, 1] - reach).min()))))
+    c1 = min(size, int(math.ceil(float((b[:, 0] + reach).max()))))
+    r1 = min(size, int(math.ceil(float((b[:, 1] + reach).max()))))
+    if c1 <= c0 or r1 <= r0:
+        return
+    col = lambda k: b[:, k].reshape(n, 1, 1)  # noqa: E731
+    du = (np.arange(c0, c1, dtype=np.float32) + 0.5)[None, None, :] - col(0)  # (n, 1, w)
+    dv = (np.arange(r0, r1, dtype=np.float32) + 0.5)[None, :, None] - col(1)  # (n, h, 1)
+    c, sn = col(2), col(3)
+    # image offset (du, dv) = (−y, −x) in agent pixels; box axes: along = x·c + y·s, across = −x·s + y·c;
+    # both axes at once: (2, n, h, w) against half sizes (2, n, 1, 1)
+    axes = np.stack(np.broadcast_arrays(-(dv * c) - du * sn, dv * sn - du * c))
+    ov = _overlap_1d(axes, b[:, 4:6].T.reshape(2, n, 1, 1))
+    alpha = ov[0] * ov[1]  # (n, h, w)
+    keep = 1.0 - alpha
+    after = np.ones_like(alpha)  # after[i] = Π over newer boxes j > i of (1 − αⱼ)
+    if n > 1:
+        after[:-1] = np.cumprod(keep[:0:-1], axis=0)[::-1]
+    brightness = np.maximum(0.0, 1.0 - (n - 1 - np.arange(n, dtype=np.float32)) * spec.fade_delta).reshape(n, 1, 1)
+    red = (alpha * after * (255.0 * brightness)).sum(axis=0)
+    through = after[0] * keep[0]  # Π over all boxes of (1 − α)
+    patch = image[r0:r1, c0:c1].astype(np.float32)
+    patch *= through[:, :, None]
+    patch[..., 0] += red
+    image[r0:r1, c0:c1] = np.rint(patch).astype(np.uint8)
 
 
 def draw_history(
@@ -197,34 +342,15 @@ def draw_history(
 ) -> None:
     """Draw the target's boxes, oldest first, in place on an RGB image (S, S, 3).
 
-    The box K steps back (K = 0 newest) is red (255·b, 0, 0), b = max(0, 1 − K·δ). One
-    ``cv2.fillPoly`` call per box, so overlapping boxes never cancel out (even-odd fill).
+    The box K steps back (K = 0 newest) is red (255·b, 0, 0), b = max(0, 1 − K·δ). Version 1: one
+    ``cv2.fillPoly`` call per box, so overlapping boxes never cancel out (even-odd fill). Version 2: each box
+    is composited over what is below with its fractional coverage α: colour ← α·box + (1 − α)·below.
     """
-    from service.geometry import site_to_agent_xy
-
-    length_m, width_m = vehicle_size_m
-    x_new, y_new, h_new = history.newest_pose
-    hl, hw = 0.5 * length_m, 0.5 * width_m
-    corners_m = ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))
-    u0, v0 = spec.origin_uv
-    p = spec.pixel_size_m
-    shift = 8
-    scale = float(1 << shift)
-    # Plain floats (at most history_steps boxes of 4 corners): cheaper than a dozen numpy calls on (n, 4) arrays.
-    boxes = []
-    for x, y, heading in zip(history.x.tolist(), history.y.tolist(), history.heading.tolist()):
-        cx, cy = site_to_agent_xy(x, y, x_new, y_new, h_new)  # box centre, agent frame
-        c, s = math.cos(heading - h_new), math.sin(heading - h_new)
-        box = []
-        for lx, ly in corners_m:
-            ax, ay = cx + c * lx - s * ly, cy + s * lx + c * ly
-            box.append((round((u0 - ay / p - 0.5) * scale), round((v0 - ax / p - 0.5) * scale)))
-        boxes.append(box)
-    pts_all = np.array(boxes, dtype=np.int32).reshape(-1, 4, 1, 2)  # (n, 4, 1, 2) fixed-point pixels
-    n = len(boxes)
-    for i in range(n):
-        b = max(0.0, 1.0 - (n - 1 - i) * spec.fade_delta)  # i = n-1 is the newest box
-        cv2.fillPoly(image, [pts_all[i]], color=(int(round(255 * b)), 0, 0), lineType=cv2.LINE_8, shift=shift)
+    boxes = _history_boxes(history, vehicle_size_m, spec)
+    if spec.version == 1:
+        _draw_history_hard(image, boxes, spec)
+    else:
+        _draw_history_subpixel(image, boxes, spec)
 
 
 def rasterize(

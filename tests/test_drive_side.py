@@ -91,7 +91,7 @@ def _world(tmp_path: Path, sign: float) -> tuple[Any, Any]:
     return site, hist
 
 
-@pytest.mark.parametrize("preset", ["cpu96", "cpu128", "paper"])
+@pytest.mark.parametrize("preset", ["cpu96", "cpu128", "paper", "cpu96v2"])
 def test_column_flip_is_the_mirrored_world(tmp_path: Path, preset: str) -> None:
     spec = PRESETS[preset]
     site, hist = _world(tmp_path, 1.0)
@@ -100,7 +100,9 @@ def test_column_flip_is_the_mirrored_world(tmp_path: Path, preset: str) -> None:
     b = rasterize(site_m, hist_m, (12.0, 6.0), spec)
     assert (a != mirror_rasters(a[None])[0]).any(), "the scene must be asymmetric for the test to mean anything"
     flipped = mirror_rasters(a[None])[0]
-    diff = (flipped != b).any(axis=-1)
+    # v2 edge pixels hold fractions: the mirrored world's 0.5 m site bitmap sits on another grid, so allow small levels
+    tol = 0 if spec.version == 1 else 8
+    diff = (np.abs(flipped.astype(int) - b.astype(int)) > tol).any(axis=-1)
     assert diff.mean() < 0.01, f"{diff.mean():.2%} of pixels differ between the flipped raster and the mirrored world"
     # and only where rounding can tell them apart: on an edge (ground/berm or a history box) of the mirrored world
     k3 = np.ones((3, 3), np.uint8)

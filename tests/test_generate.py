@@ -9,6 +9,7 @@ import shapely
 
 from model_export.generate import generate
 from model_export.samples import SPLITS, SampleSet
+from service.raster import DEFAULT_PRESET
 from model_export.world.tracks_io import read_tracks
 from service.maps import load_maps_dir
 
@@ -53,7 +54,7 @@ def test_tracks_round_trip_and_futures_on_drivable_ground(small: tuple[Path, dic
         sel = cols["site_id"] == sid
         assert sm.contains_xy(cols["x_true"][sel], cols["y_true"][sel]).all()
     for split in SPLITS:
-        ds = SampleSet.load(out / "samples" / "cpu96", split)
+        ds = SampleSet.load(out / "samples" / DEFAULT_PRESET, split)
         for i in range(len(ds)):
             sm = sites[ds.meta["sites"][split][int(ds.arrays["site"][i])]]
             fut = ds.arrays["future_site"][i]

@@ -95,3 +95,21 @@ def test_duplicate_time_gap_and_empty() -> None:
         resample_states([])
     with pytest.raises(HistoryError, match=r"history\[0\].speed: is missing"):
         resample_states([{"t": 0.0, "x": 0.0, "y": 0.0, "heading": 0.0}])
+
+
+def test_derived_rates_fit_a_line_over_the_last_two_seconds() -> None:
+    # exact on a steady turn, at any rate
+    for period in (0.1, 1.0):
+        t = np.arange(0.0, 4.01, period)
+        h = resample(t, t * 3.0, np.zeros_like(t), 0.2 + 0.05 * t, 3.0 + 0.4 * t)
+        assert h.yaw_rate == pytest.approx(np.full(6, 0.05), abs=1e-9)
+        assert h.accel == pytest.approx(np.full(6, 0.4), abs=1e-9)
+    # a 1 Hz GNSS course with 0.02 rad noise: the fit's newest yaw rate is far steadier than a two-point difference
+    rng = np.random.default_rng(0)
+    t = np.arange(0.0, 4.01, 1.0)
+    fit, two_point = [], []
+    for _ in range(400):
+        course = 0.02 * rng.normal(size=len(t))
+        fit.append(resample(t, t * 3.0, np.zeros_like(t), course, np.full(len(t), 3.0)).yaw_rate[-1])
+        two_point.append(course[-1] - course[-2])
+    assert np.std(fit) < 0.6 * np.std(two_point)

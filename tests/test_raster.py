@@ -120,3 +120,67 @@ def test_spec_pixel_transforms_round_trip() -> None:
     pts = np.random.default_rng(0).normal(size=(20, 2)) * 20
     np.testing.assert_allclose(spec.pixels_to_agent(spec.agent_to_pixels(pts)), pts, atol=1e-9)
     assert tuple(spec.agent_to_pixels([10.0, 0.0])) == pytest.approx((64.0, 96.0 - 10 / 0.75))
+
+
+# ----------------------------------------------------------------------------- version 2: sub-pixel coverage
+
+TINY2 = TINY.model_copy(update={"name": "tiny2", "version": 2})
+
+
+def test_spec_version_defaults_to_hard_pixels_for_old_model_files() -> None:
+    old = TINY.model_dump()
+    del old["version"]
+    assert RasterSpec.model_validate(old).version == 1
+    assert get_preset("cpu96v2").version == 2 and get_preset("cpu96").version == 1
+    with pytest.raises(ValueError):
+        RasterSpec.model_validate({**old, "version": 3})
+
+
+def test_subpixel_road_edge_holds_the_covered_fraction() -> None:
+    # the 6.4 m road pointing up covers u ∈ [12.8, 19.2]: columns 13..18 fully, 12 and 19 by 0.2
+    img = rasterize(_road_site(math.radians(90.0)), _history(math.radians(90.0), n=1), (0.1, 0.1), TINY2)
+    g = img[16, :, 1].astype(float) / 255.0
+    assert g[14:18].min() > 0.97 and g[:10].max() == 0.0 and g[23:].max() == 0.0
+    # the row's total coverage is the road's width in pixels (the box filter and bilinear sampling keep area)
+    assert g.sum() == pytest.approx(6.4, abs=0.15)
+
+
+def test_subpixel_box_coverage_is_its_area() -> None:
+    site = parse_site_map(map_doc([box(-200, -200, 200, 200)]))  # all drivable: the red channel stays 255
+    for heading_deg in (0.0, 23.0, 45.0):
+        h = math.radians(heading_deg)
+        img = rasterize(site, _history(h, n=1), (6.0, 3.0), TINY2)
+        alpha = 1.0 - img[:, :, 1].astype(float) / 255.0  # green is removed where the box covers
+        assert alpha.sum() == pytest.approx(18.0, rel=0.03), heading_deg
+        assert img[:, :, 0].min() == 255  # red: full brightness box over white ground
+
+
+def test_subpixel_raster_moves_a_little_for_a_tiny_pose_change() -> None:
+    """1 cm of translation or 1 mrad of rotation changes a v2 raster by a fraction of a level per edge pixel,
+    while a v1 raster may flip whole pixels."""
+    h = math.radians(37.0)
+    site = _road_site(h)
+    base = _history(h, n=6)
+
+    def moved(dx: float, dh: float):  # type: ignore[no-untyped-def]
+        return resample(base.t, base.x + dx, base.y, base.heading + dh, base.speed)
+
+    for spec in (TINY2, get_preset("cpu96v2")):
+        a = rasterize(site, base, (9.0, 4.0), spec).astype(int)
+        u0, v0 = spec.origin_uv
+        reach_px = math.hypot(max(u0, spec.size_px - u0), max(v0, spec.size_px - v0))  # farthest pixel from the agent
+        for dx, dh in ((0.01, 0.0), (0.0, 0.001)):
+            b = rasterize(site, moved(dx, dh), (9.0, 4.0), spec).astype(int)
+            diff = np.abs(a - b)
+            shift_px = dx / spec.pixel_size_m + dh * reach_px  # the most any image point moves
+            # an edge pixel changes by about the share of it the edge sweeps (+ uint8 rounding), never by a pixel
+            assert diff.max() <= 255 * shift_px * 1.3 + 3, (spec.name, dx, dh, diff.max(), shift_px)
+    # the same 1 mrad turn flips at least one whole pixel somewhere on the hard raster of a long road
+    flips = 0
+    for k in range(20):
+        hh = h + 0.003 * k
+        s1 = rasterize(_road_site(hh), _history(hh, n=1), (0.1, 0.1), get_preset("cpu96"))
+        s2 = rasterize(_road_site(hh), resample(*[np.atleast_1d(v) for v in (0.0, 0.0, 0.0, hh + 0.001, 2.0)]),
+                       (0.1, 0.1), get_preset("cpu96"))
+        flips += int((np.abs(s1.astype(int) - s2.astype(int)) == 255).any())
+    assert flips > 0

@@ -143,3 +143,26 @@ def test_schedule_and_batches() -> None:
     assert len(np.unique(np.concatenate(idx))) == 8
     with pytest.raises(ValueError, match="epochs or budget_min"):
         TrainConfig(epochs=None, budget_min=None)
+
+
+@pytest.mark.slow
+def test_torchrun_two_cpu_processes_end_with_identical_weights(tmp_path: Path) -> None:
+    """DistributedDataParallel over gloo: 2 CPU ranks train a few steps; rank 0 logs that their weights agree."""
+    import subprocess
+    import sys
+
+    data = write_fake_samples(tmp_path / "samples" / "test32", {"train": 64, "val": 16, "test": 8})
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "model_export.train",
+           "--data", str(data), "--out", str(out), "--modes", "2", "--width", "0.25", "--hidden", "32", "--batch", "16",
+           "--epochs", "2", "--threads", "1", "--no-progress"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    log = read_log(out)
+    start, end = log[0], log[-1]
+    assert start["ranks"] == 2 and end["event"] == "end" and end["ranks_identical"] is True
+    assert end["steps"] == 2 * 4  # 64 samples / global batch 16, two epochs: each rank took 8 half-batches
+    model, _, _ = load_checkpoint(out / "last.pt")
+    from model_export.distributed import weights_digest
+
+    assert weights_digest(model) == end["weights_sha256"]  # rank 0's checkpoint holds the agreed weights

@@ -14,6 +14,7 @@ from shapely.geometry import LineString, Point
 from model_export.world.driving import simulate_site
 from model_export.world.from_map import network_from_drivable, site_from_map
 from service.maps import load_site_map
+from service.raster import DEFAULT_PRESET
 
 pytestmark = pytest.mark.slow
 
@@ -63,7 +64,7 @@ def test_real_geometry_set_is_all_test(tmp_path: Path, repo_root: Path) -> None:
     assert m["counts"]["test"]["samples"] > 0 and m["counts"]["train"]["samples"] == 0
     assert m["counts"]["val"]["samples"] == 0 and m["sites"] == ["demo-pit"]
     assert (tmp_path / "real" / "networks" / "demo-pit.png").stat().st_size > 1000
-    meta = json.loads((tmp_path / "real" / "samples" / "cpu96" / "meta.json").read_text())
+    meta = json.loads((tmp_path / "real" / "samples" / DEFAULT_PRESET / "meta.json").read_text())
     assert meta["sites"]["test"] == ["demo-pit"]
 
 

@@ -21,27 +21,13 @@ from typing import Any
 
 import numpy as np
 
-from model_export.baselines import constant_velocity, ctra_rollout, ekf_ctra
+from model_export.baselines import constant_turn_rate, constant_velocity, ekf_ctra
 from model_export.samples import VEHICLE_TYPES, SampleSet
+from service.raster import DEFAULT_PRESET
 
 JUNCTION_REACH_M = 40.0
 REFERENCE = {"ekf_ade_m": 2.195, "ekf_fde_m": 5.485, "junction_pickup_cv_ade_m": 3.3, "junction_pickup_ctrv_ade_m": 2.3}
 TOLERANCE = 0.25
-
-
-def ctrv(history: np.ndarray, horizon_steps: int = 12, step_s: float = 0.5) -> np.ndarray:
-    """Constant turn rate and velocity from the newest state's speed and yaw rate → (N, 1, H, 2) agent frame."""
-    h = np.asarray(history, dtype=np.float64)
-    newest = h[:, -1]
-    s = np.zeros((len(h), 6))
-    s[:, 0], s[:, 1], s[:, 2] = newest[:, 1], newest[:, 2], newest[:, 3]
-    s[:, 3] = np.maximum(newest[:, 4], 0.0)
-    s[:, 4] = np.nan_to_num(newest[:, 6])
-    xy = ctra_rollout(s, step_s * np.arange(1, horizon_steps + 1, dtype=np.float64))
-    c, sn = np.cos(newest[:, 3]), np.sin(newest[:, 3])
-    d = xy - newest[:, None, 1:3]
-    return np.stack([d[..., 0] * c[:, None] + d[..., 1] * sn[:, None],
-                     -d[..., 0] * sn[:, None] + d[..., 1] * c[:, None]], axis=-1)[:, None]
 
 
 def _ade_fde(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
@@ -51,7 +37,7 @@ def _ade_fde(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
     return float(err.mean()), float(err[:, -1].mean())
 
 
-def predictability(data: Path, split: str = "train", preset: str = "cpu96", max_samples: int | None = 20000,
+def predictability(data: Path, split: str = "train", preset: str = DEFAULT_PRESET, max_samples: int | None = 20000,
                    seed: int = 0) -> dict[str, Any]:
     """The module docstring's figures on one split of a dataset, with the references and whether each is within
     ±25 %."""
@@ -71,10 +57,7 @@ def predictability(data: Path, split: str = "train", preset: str = "cpu96", max_
     a = {k: v[full] for k, v in a.items()}
     ekf = ekf_ctra(hist)
     cv = constant_velocity(hist)
-    tr = ctrv(hist)
-    out: dict[str, Any] = {"split": split, "samples": int(len(gt))}
-    out["ekf_ade_m"], out["ekf_fde_m"] = _ade_fde(ekf, gt)
-    out["cv_ade_m"], _ = _ade_fde(cv, gt)
+    tr = constant_turn_rate(hist)
     # junctions from the maps
     maps = load_maps_dir(data / "maps")
     names = ds.meta["sites"][split]
@@ -89,20 +72,31 @@ def predictability(data: Path, split: str = "train", preset: str = "cpu96", max_
             d = np.min(np.hypot(pose[m, None, 0] - junctions[None, :, 0], pose[m, None, 1] - junctions[None, :, 1]),
                        axis=1)
             near[m] = d <= JUNCTION_REACH_M
-    pick = (a["vehicle"] == VEHICLE_TYPES.index("pickup")) & near
-    moving = hist[:, -1, 4] > 0.5
-    sel = pick & moving
-    out["junction_pickup_samples"] = int(sel.sum())
-    if sel.any():
-        out["junction_pickup_cv_ade_m"], _ = _ade_fde(cv[sel], gt[sel])
-        out["junction_pickup_ctrv_ade_m"], _ = _ade_fde(tr[sel], gt[sel])
+    pick = (a["vehicle"] == VEHICLE_TYPES.index("pickup")) & near & (hist[:, -1, 4] > 0.5)
+
+    def figures(keep: np.ndarray) -> dict[str, Any]:
+        f: dict[str, Any] = {"samples": int(keep.sum())}
+        f["ekf_ade_m"], f["ekf_fde_m"] = _ade_fde(ekf[keep], gt[keep])
+        f["cv_ade_m"], _ = _ade_fde(cv[keep], gt[keep])
+        sel = pick & keep
+        f["junction_pickup_samples"] = int(sel.sum())
+        if sel.any():
+            f["junction_pickup_cv_ade_m"], _ = _ade_fde(cv[sel], gt[sel])
+            f["junction_pickup_ctrv_ade_m"], _ = _ade_fde(tr[sel], gt[sel])
+        return {k: (round(v, 3) if isinstance(v, float) else v) for k, v in f.items()}
+
+    out: dict[str, Any] = {"split": split, **figures(np.ones(len(gt), dtype=bool))}
+    degraded = a["degraded"].astype(bool) if "degraded" in a else np.zeros(len(gt), dtype=bool)
+    # the split as fed (clean and degraded histories mixed) is what the checks use; the clean histories alone
+    # (the logged 10 Hz states, as the real references were recorded) are reported beside it
+    out["clean_only"] = figures(~degraded)
+    out["degraded_share"] = round(float(degraded.mean()), 3) if len(degraded) else 0.0
     checks = {}
     for k, ref in REFERENCE.items():
         if k in out:
-            out[k] = round(out[k], 3)
             checks[k] = {"generated": out[k], "real": ref, "ratio": round(out[k] / ref, 3),
-                         "within_25pct": abs(out[k] / ref - 1.0) <= TOLERANCE}
-    out["cv_ade_m"] = round(out["cv_ade_m"], 3)
+                         "within_25pct": abs(out[k] / ref - 1.0) <= TOLERANCE,
+                         "clean_only": out["clean_only"].get(k)}
     out["checks"] = checks
     return out
 
@@ -112,7 +106,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("data", type=Path)
     ap.add_argument("--split", default="train")
-    ap.add_argument("--preset", default="cpu96")
+    ap.add_argument("--preset", default=DEFAULT_PRESET)
     ap.add_argument("--max-samples", type=int, default=20000)
     args = ap.parse_args(argv)
     print(json.dumps(predictability(args.data, args.split, args.preset, args.max_samples), indent=1))

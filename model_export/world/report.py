@@ -185,13 +185,17 @@ def predictability_section(out: Path) -> list[str]:
     lines = ["", "## Predictability against real driving", "",
              "6-s horizon, 6 states at 2 Hz, the project's own baselines (`python -m model_export.world.predictability`). "
              "Real: the paper's EKF on real mine data; real pickup trajectories at mine junctions (CV, constant turn "
-             "rate). Within = ±25 %.", "",
-             "| figure | real | generated, train | generated, test | within (test) |", "|---|---|---|---|---|"]
+             "rate). Within = ±25 %. The splits are measured as fed, clean and degraded histories mixed "
+             "(`model_export/feeds.py`); the last column is the test split's clean histories alone (the logged 10 Hz "
+             "states, the way both real references were recorded).", "",
+             "| figure | real | generated, train | generated, test | within (test) | test, clean histories only |",
+             "|---|---|---|---|---|---|"]
     res = {split: predictability(out, split) for split in ("train", "test")}
     for key, ref in REFERENCE.items():
         tr, te = res["train"].get(key), res["test"].get(key)
         ok = res["test"]["checks"].get(key, {}).get("within_25pct")
-        lines.append(f"| {key} | {ref} | {tr} | {te} | {'yes' if ok else '**no**'} |")
+        clean = res["test"]["clean_only"].get(key)
+        lines.append(f"| {key} | {ref} | {tr} | {te} | {'yes' if ok else '**no**'} | {clean} |")
     return lines
 
 
