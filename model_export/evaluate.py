@@ -401,7 +401,8 @@ def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path,
     parts = [("test", data)] + ([("real", real)] if real is not None else [])
     for key, folder in parts:
         ds, sites = _load(folder, preset, "test", max_samples)
-        res[key] = evaluate_set(set_context(key, ds, sites), models, drive_side, fig_dir)
+        # no pictures of the real-geometry set: a real mine's mask may come without a licence to redistribute
+        res[key] = evaluate_set(set_context(key, ds, sites), models, drive_side, fig_dir if key == "test" else None)
         res[key]["site_drive_sides"] = dict(zip(res[key]["sites"], ds.site_drive_sides()))
         if feeds and models:
             res[f"feeds_{key}"] = feed_classes(folder, ds, sites, models, drive_side, max_feed_samples)

@@ -11,12 +11,13 @@ ones. One label per sample, first match wins:
   ramps show up here: a 2-D map carries no grade, so a ramp is not told apart from any other bend);
 * ``road`` — the rest: straight-ish driving on a road.
 
-**Junction coverage**: at ``junction`` samples that have not yet entered the junction (the current position
-is outside the node's radius + margin, so the branch is still a choice ahead), the branch the vehicle took is the bearing, seen from the
-junction node, of the first ground-truth point back beyond the node's radius + margin after entering it (a
-future that does not get through the junction within the horizon has no branch and is left out). A mode takes
-the same branch when it gets through too and its exit bearing is within ``BRANCH_TOLERANCE_DEG``. Coverage is the
-share of those samples where some mode does.
+**Junction coverage**: a sample has a branch ahead when its ground truth reaches its closest approach to the
+junction node at least 1 s from now (the choice is still ahead) and it travels at least ``BRANCH_MIN_TRAVEL_M``.
+The branch taken is the turn the vehicle makes: left, straight or right by its heading over the horizon's last
+second against its heading now (within ``BRANCH_TOLERANCE_DEG``: straight). A mode takes the branch when it
+makes the same turn. Coverage is the share of samples with a branch ahead where some mode does. (Mine
+junctions are 30–60 m across, more than a vehicle covers in 6 s, so where the vehicle is heading at the end
+tells the branches apart, not where it leaves the junction area.)
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ PLACES = ("junction", "pad", "bend", "road")
 JUNCTION_MARGIN_M = 5.0
 BEND_DEG = 45.0
 BRANCH_TOLERANCE_DEG = 30.0
+BRANCH_MIN_TRAVEL_M = 5.0
 
 
 @dataclass(frozen=True)
@@ -101,23 +103,19 @@ def classify_places(nodes: SiteNodes, pose: npt.ArrayLike, gt_site: npt.ArrayLik
     return place, junction
 
 
-def _exit_bearing(path: npt.NDArray[np.float64], centre: npt.NDArray[np.float64], reach_m: float) -> float:
-    """Bearing (rad) from ``centre`` of the first point of ``path`` (T, 2) beyond ``reach_m`` after the path has come
-    within ``reach_m``; NaN if it never enters or never leaves again."""
-    d = np.hypot(path[:, 0] - centre[0], path[:, 1] - centre[1])
-    inside = np.flatnonzero(d <= reach_m)
-    if not len(inside):
-        return float("nan")
-    out = np.flatnonzero(d[inside[0]:] > reach_m)
-    if not len(out):
-        return float("nan")
-    q = path[inside[0] + int(out[0])]
-    return math.atan2(q[1] - centre[1], q[0] - centre[0])
+def _turn_class(path_site: npt.NDArray[np.float64], heading_now: float) -> int:
+    """−1 right, 0 straight, +1 left: the heading of the path's last 1 s against ``heading_now``
+    (``BRANCH_TOLERANCE_DEG`` either way counts as straight); 0 for a path that barely moves at its end."""
+    d = path_site[-1] - path_site[-3]
+    if math.hypot(d[0], d[1]) < 0.3:
+        return 0
+    turn = math.degrees(math.remainder(math.atan2(d[1], d[0]) - heading_now, 2 * math.pi))
+    return 0 if abs(turn) <= BRANCH_TOLERANCE_DEG else (1 if turn > 0 else -1)
 
 
 def junction_coverage(nodes: SiteNodes, junction: npt.ArrayLike, pose: npt.ArrayLike, gt_site: npt.ArrayLike,
                       pred_site: npt.ArrayLike) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
-    """(has a branch (N,), some mode takes it (N,)) for samples of one site; ``junction`` from
+    """(has a branch ahead (N,), some mode takes it (N,)) for samples of one site; ``junction`` from
     :func:`classify_places` (−1 = not at a junction), ``pred_site`` (N, M, H, 2) site frame."""
     j = np.asarray(junction, dtype=np.int64)
     p = np.asarray(pose, dtype=np.float64)
@@ -125,21 +123,16 @@ def junction_coverage(nodes: SiteNodes, junction: npt.ArrayLike, pose: npt.Array
     q = np.asarray(pred_site, dtype=np.float64)
     has = np.zeros(len(j), dtype=bool)
     hit = np.zeros(len(j), dtype=bool)
-    tol = math.radians(BRANCH_TOLERANCE_DEG)
     for i in np.flatnonzero(j >= 0):
         c = nodes.junction_xy[j[i]]
-        reach = float(nodes.junction_r[j[i]]) + JUNCTION_MARGIN_M
-        if math.hypot(p[i, 0] - c[0], p[i, 1] - c[1]) <= reach:
-            continue  # already in the junction: its branch is no longer a choice ahead
-        b_gt = _exit_bearing(np.concatenate([p[i, None, :2], g[i]]), c, reach)
-        if math.isnan(b_gt):
-            continue
+        path = np.concatenate([p[i, None, :2], g[i]])
+        d = np.hypot(path[:, 0] - c[0], path[:, 1] - c[1])
+        if int(d.argmin()) < 2 or np.hypot(*(path[-1] - path[0])) < BRANCH_MIN_TRAVEL_M:
+            continue  # the junction is behind or under the vehicle already, or it hardly moves: no choice ahead
         has[i] = True
-        for m in range(q.shape[1]):
-            b = _exit_bearing(np.concatenate([p[i, None, :2], q[i, m]]), c, reach)
-            if not math.isnan(b) and abs(math.remainder(b - b_gt, 2 * math.pi)) <= tol:
-                hit[i] = True
-                break
+        want = _turn_class(path, float(p[i, 2]))
+        hit[i] = any(_turn_class(np.concatenate([p[i, None, :2], q[i, m]]), float(p[i, 2])) == want
+                     for m in range(q.shape[1]))
     return has, hit
 
 

@@ -1,5 +1,4 @@
 """Evaluation end to end on a small real map: a T junction, three drivers (through, right turn, left turn)."""
-
 from __future__ import annotations
 
 import json
@@ -23,6 +22,7 @@ from service.raster import get_preset
 from tests.conftest import map_doc, write_map
 
 SPEED = 6.0
+pytestmark = pytest.mark.slow  # builds a small world and runs the whole evaluation
 
 
 def _path_track(points: np.ndarray, speed: float = SPEED, dt: float = 0.1) -> dict[str, np.ndarray]:
@@ -85,13 +85,15 @@ def test_places_find_the_junction_and_coverage_needs_the_branch(tdata: Path) -> 
     a = ds.arrays
     place, junction = classify_places(nodes, a["pose"], a["future_site"], a["future"].astype(float))
     assert (place == PLACES.index("junction")).sum() > 10 and (place == PLACES.index("road")).sum() > 10
-    # the truth itself always takes its own branch; a mode frozen at the current position never does
+    # the truth itself always takes its own branch; a single straight-on mode takes it only where the vehicle goes
+    # straight through, so it misses the turning vehicles' branches
     gt = a["future_site"][:, None]
     has, hit = junction_coverage(nodes, junction, a["pose"], a["future_site"], gt)
     assert has.sum() > 3 and hit[has].all()
-    frozen = np.repeat(a["pose"][:, None, None, :2], 12, axis=2)
-    _, hit0 = junction_coverage(nodes, junction, a["pose"], a["future_site"], frozen)
-    assert not hit0[has].any()
+    t = 0.5 * np.arange(1, 13)
+    ahead = a["pose"][:, None, :2] + SPEED * t[None, :, None] * np.stack([np.cos(a["pose"][:, 2]), np.sin(a["pose"][:, 2])], 1)[:, None]
+    _, hit_straight = junction_coverage(nodes, junction, a["pose"], a["future_site"], ahead[:, None])
+    assert hit_straight[has].any() and not hit_straight[has].all()
 
 
 def test_feed_classes_share_windows_and_degrade(tdata: Path) -> None:

@@ -9,9 +9,9 @@ import shapely
 
 from model_export.generate import generate
 from model_export.samples import SPLITS, SampleSet
-from service.raster import DEFAULT_PRESET
 from model_export.world.tracks_io import read_tracks
 from service.maps import load_maps_dir
+from service.raster import DEFAULT_PRESET
 
 
 @pytest.fixture(scope="module")
