@@ -32,7 +32,7 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -43,6 +43,9 @@ from service.geometry import site_to_agent
 from service.history import HistoryError, resample
 from service.maps import SiteMap, load_maps_dir
 from service.raster import DEFAULT_PRESET, RasterSpec, get_preset, rasterize
+
+if TYPE_CHECKING:
+    from service.history import ResampledHistory
 
 HORIZON_STEPS = 12
 STEP_S = 0.5
@@ -260,6 +263,16 @@ def _site_style(sm: SiteMap) -> str:
     return str(site.get("style", "road")) if isinstance(site, dict) else "road"
 
 
+def sample_history(arrays: dict[str, npt.NDArray[Any]], i: int) -> "ResampledHistory":
+    """Sample ``i``'s history on the model grid (site frame, times relative to the newest state) from the
+    samples arrays, as the rasterizer takes it."""
+    from service.history import ResampledHistory
+
+    hl = int(arrays["history_len"][i])
+    rows = arrays["history"][i, -hl:].astype(np.float64)
+    return ResampledHistory(*(rows[:, c].copy() for c in range(7)))
+
+
 def render_split(
     raw: RawSamples, sites: dict[str, SiteMap], spec: RasterSpec, raster_path: Path, progress: bool = True
 ) -> None:
@@ -276,12 +289,8 @@ def render_split(
 
         it = tqdm(it, desc=f"rasterize {raster_path.stem}", unit="sample", mininterval=1.0)
     a = raw.arrays
-    from service.history import ResampledHistory
-
     for i in it:
-        hl = int(a["history_len"][i])
-        rows = a["history"][i, -hl:].astype(np.float64)
-        rh = ResampledHistory(*(rows[:, c].copy() for c in range(7)))
+        rh = sample_history(a, i)
         rasterize(sites[raw.site_ids[i]], rh, (float(a["length_m"][i]), float(a["width_m"][i])), spec, out=mm[i])
     mm.flush()
     del mm

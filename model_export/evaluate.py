@@ -298,16 +298,21 @@ def evaluate_set(ctx: SetContext, models: dict[str, Path], drive_side: str | Non
             "places": {p: int((ctx.place == i).sum()) for i, p in enumerate(PLACES)}, "figures": figs}
 
 
-def feed_classes(data: Path, ds: SampleSet, sites: dict[str, SiteMap], models: dict[str, Path], drive_side: str | None,
-                 max_samples: int = 3000) -> dict[str, Any]:
-    """minADE per input-quality class (:mod:`model_export.feedclass`) on the same windows, and against clean 2 Hz."""
-    from model_export.feedclass import FEED_CLASSES, feed_class_sets
+def read_set_tracks(data: Path, sites: dict[str, SiteMap]) -> dict[str, npt.NDArray[Any]] | None:
+    """The tracks a sample set was cut from (``data/tracks.parquet`` or ``.csv``), site frame; None if absent."""
     from model_export.world.tracks_io import read_tracks
 
     tracks = next((p for p in (data / "tracks.parquet", data / "tracks.csv") if p.is_file()), None)
-    if tracks is None:
-        raise ValueError(f"{data}: no tracks.parquet / tracks.csv to re-feed the windows from")
-    cols = read_tracks(tracks, projections={k: v.projection for k, v in sites.items()})
+    return None if tracks is None else read_tracks(tracks, projections={k: v.projection for k, v in sites.items()})
+
+
+def feed_classes(cols: dict[str, npt.NDArray[Any]] | None, ds: SampleSet, sites: dict[str, SiteMap],
+                 models: dict[str, Path], drive_side: str | None, max_samples: int = 3000) -> dict[str, Any]:
+    """minADE per input-quality class (:mod:`model_export.feedclass`) on the same windows, and against clean 2 Hz."""
+    from model_export.feedclass import FEED_CLASSES, feed_class_sets
+
+    if cols is None:
+        raise ValueError("no tracks.parquet / tracks.csv beside the samples to re-feed the windows from")
     sets = feed_class_sets(cols, sites, list(ds.meta["sites"][ds.split]), ds.spec, max_samples=max_samples)
     out: dict[str, Any] = {"classes": list(FEED_CLASSES), "samples": len(next(iter(sets.values()))), "methods": {}}
     for name, fs in sets.items():
@@ -326,21 +331,18 @@ def feed_classes(data: Path, ds: SampleSet, sites: dict[str, SiteMap], models: d
     return out
 
 
-def stability_figures(data: Path, ds: SampleSet, sites: dict[str, SiteMap], model: Path, drive_side: str | None,
-                      n: int = 2000, consecutive_sites: int = 8) -> dict[str, Any]:
+def stability_figures(cols: dict[str, npt.NDArray[Any]] | None, ds: SampleSet, sites: dict[str, SiteMap], model: Path,
+                      drive_side: str | None, n: int = 2000, consecutive_sites: int = 8) -> dict[str, Any]:
     """:mod:`model_export.stability` on the split: perturbations, and predictions 0.5 s apart on a few sites."""
     from model_export import stability
     from model_export.feedclass import feed_class_sets
-    from model_export.world.tracks_io import read_tracks
 
     def run(s: SampleSet) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         return predict_model(model, s, drive_side=drive_side)
 
     names = list(ds.meta["sites"][ds.split])
     out = {"perturbation": stability.perturbation(ds, sites, names, run, n=n)}
-    tracks = next((p for p in (data / "tracks.parquet", data / "tracks.csv") if p.is_file()), None)
-    if tracks is not None:
-        cols = read_tracks(tracks, projections={k: v.projection for k, v in sites.items()})
+    if cols is not None:
         sub = names[:consecutive_sites]
         half = feed_class_sets(cols, sites, sub, ds.spec, classes=["clean_2hz"], stride_s=0.5)["clean_2hz"]
         out["consecutive"] = stability.consecutive(half, run, step_s=0.5)
@@ -404,10 +406,12 @@ def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path,
         # no pictures of the real-geometry set: a real mine's mask may come without a licence to redistribute
         res[key] = evaluate_set(set_context(key, ds, sites), models, drive_side, fig_dir if key == "test" else None)
         res[key]["site_drive_sides"] = dict(zip(res[key]["sites"], ds.site_drive_sides()))
+        want_stability = stability and key == "test" and candidate in models
+        cols = read_set_tracks(folder, sites) if (feeds and models) or want_stability else None  # read once
         if feeds and models:
-            res[f"feeds_{key}"] = feed_classes(folder, ds, sites, models, drive_side, max_feed_samples)
-        if stability and key == "test" and candidate in models:
-            res["stability"] = stability_figures(folder, ds, sites, models[candidate], drive_side)
+            res[f"feeds_{key}"] = feed_classes(cols, ds, sites, models, drive_side, max_feed_samples)
+        if want_stability:
+            res["stability"] = stability_figures(cols, ds, sites, models[candidate], drive_side)
     res["checks"] = checks(res, candidate)
     (report_dir / "evaluation.json").write_text(json.dumps(res, indent=2))
     write_report(res, report_dir)

@@ -23,21 +23,15 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from model_export.dataset import sample_history
 from model_export.samples import SampleSet
 from service.geometry import agent_to_site_batch
-from service.history import ResampledHistory
 from service.maps import SiteMap
 from service.raster import rasterize
 
 Predict = Callable[[SampleSet], tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]]
 PERTURB_TRANSLATION_M = 0.01
 PERTURB_ROTATION_RAD = 0.001
-
-
-def _history(ds: SampleSet, i: int) -> ResampledHistory:
-    hl = int(ds.arrays["history_len"][i])
-    rows = ds.arrays["history"][i, -hl:].astype(np.float64)
-    return ResampledHistory(*(rows[:, c].copy() for c in range(7)))
 
 
 def _subset(ds: SampleSet, idx: npt.NDArray[np.int64], rasters: npt.NDArray[np.uint8] | None = None,
@@ -57,7 +51,7 @@ def perturbed(ds: SampleSet, sites: dict[str, SiteMap], site_names: list[str], i
     rasters = np.empty((len(idx), s, s, 3), dtype=np.uint8)
     pose = np.asarray(ds.arrays["pose"][idx], dtype=np.float64).copy()
     for k, i in enumerate(idx):
-        h = _history(ds, int(i))
+        h = sample_history(ds.arrays, int(i))
         h.x[-1] += dxy_m[k, 0]
         h.y[-1] += dxy_m[k, 1]
         h.heading[-1] = math.remainder(h.heading[-1] + dheading_rad, 2 * math.pi)
