@@ -2,7 +2,7 @@
 
 Writes, under ``--out DIR``:
 
-* ``DIR/maps/<site_id>.geojson`` — each site in the map contract (DESIGN.md §4), and a PNG
+* ``DIR/maps/<site_id>.geojson`` — each site in the map contract (docs/design.md §Map contract), and a PNG
   of it under ``DIR/sites/``;
 * ``DIR/tracks.parquet`` (``.csv`` with ``--csv`` or without pyarrow) — the tracks format,
   10 Hz, GNSS-like noise — exactly what a mine's own logs would look like;
@@ -51,7 +51,9 @@ def site_job(sid: str, sseed: int, duration_s: float, n_vehicles: int, site_size
     so sites can be fanned out to processes here, or to a Ray task or a Kubernetes Job array per site.
     """
     from model_export.world.driving import simulate_site
-    from model_export.world.sites import generate_site, render_site_png, write_site_geojson
+    from model_export.world.export import write_site_geojson
+    from model_export.world.generator import generate_site
+    from model_export.world.render import render_site_png
 
     site = None
     for attempt in range(5):  # the odd seed yields no valid layout: derive the next one, deterministically

@@ -1,4 +1,4 @@
-"""Human-like driving on a generated mine site → tracks (DESIGN.md §4 tracks format).
+"""Human-like driving on a generated mine site → tracks (``docs/design.md``, "Tracks format").
 
 Pipeline per vehicle (all in the site frame, metres / seconds / radians CCW from east):
 
@@ -32,11 +32,11 @@ import numpy.typing as npt
 import shapely
 from shapely.geometry.base import BaseGeometry
 
+from model_export.world.polyline import FloatArray, curvature, resample_arclength, smooth, tangents
 from model_export.world.roadnet import Node, RoadNetwork, Site
 
-FloatArray = npt.NDArray[np.float64]
-
 _DS_M = 0.5  # planned-path spacing, m
+_TANGENT_EPS = 1e-9  # length floor of the planned path's tangents (the site layout uses 1e-12)
 _DT_S = 0.05  # internal integration step, s
 _OUT_EVERY = 2  # output every 2 internal steps → 10 Hz
 OUTPUT_DT_S = _DT_S * _OUT_EVERY
@@ -123,35 +123,6 @@ class _Plan:
 # --------------------------------------------------------------------------- geometry helpers
 
 
-def _resample(pts: FloatArray, ds: float = _DS_M) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Uniformly resample a polyline (k, 2). Returns (points (N,2), arc length of the input
-    vertices (k,), arc length of the output points (N,))."""
-    seg = np.hypot(*np.diff(pts, axis=0).T)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(2, int(math.floor(s[-1] / ds)) + 1)
-    su = np.linspace(0.0, s[-1], n) if s[-1] > 0 else np.zeros(n)
-    out = np.stack([np.interp(su, s, pts[:, 0]), np.interp(su, s, pts[:, 1])], axis=1)
-    return out, s, su
-
-
-def _tangents(pts: FloatArray) -> FloatArray:
-    d = np.gradient(pts, axis=0)
-    return d / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)[:, None]
-
-
-def _curvature(pts: FloatArray) -> FloatArray:
-    """Signed curvature (N,) 1/m of a uniformly spaced polyline (N, 2)."""
-    if len(pts) < 3:
-        return np.zeros(len(pts))
-    h = np.unwrap(np.arctan2(*np.diff(pts, axis=0).T[::-1]))
-    seg = np.maximum(np.hypot(*np.diff(pts, axis=0).T), 1e-9)
-    k = np.diff(h) / (0.5 * (seg[1:] + seg[:-1]))
-    k = np.concatenate([[k[0]], k, [k[-1]]])
-    # light smoothing (≈ 2 m window) against discretisation noise
-    w = np.ones(5) / 5.0
-    return np.convolve(np.pad(k, 2, mode="edge"), w, mode="valid")
-
-
 def _bezier(p0: FloatArray, t0: FloatArray, p3: FloatArray, t3: FloatArray, handle: float) -> FloatArray:
     """Cubic Bézier from p0 (tangent t0) to p3 (tangent t3), handles ``handle`` × chord."""
     chord = float(np.hypot(*(p3 - p0)))
@@ -213,7 +184,7 @@ class _SiteModel:
             hl, hr = e.half_width_left_m, e.half_width_right_m
             if e.a != from_node:
                 hl, hr = hr[::-1], hl[::-1]
-            rs, s_in, s_out = _resample(pts)
+            rs, s_in, s_out = resample_arclength(pts, _DS_M, round_up=False)
             self._edge_cache[key] = (rs, s_out, np.interp(s_out, s_in, hl), np.interp(s_out, s_in, hr))
         return self._edge_cache[key]
 
@@ -276,16 +247,6 @@ def _choose_goal(sm: _SiteModel, task: str, here: int, rng: np.random.Generator)
 # --------------------------------------------------------------------------- path pieces
 
 
-def _smooth(x: FloatArray, window: int) -> FloatArray:
-    """Moving average (N,) with edge padding; ``window`` samples (odd or even)."""
-    if len(x) < 3 or window < 2:
-        return x
-    w = min(window, 2 * len(x) - 1)
-    k = np.ones(w) / w
-    pad = np.pad(x, (w // 2, w - 1 - w // 2), mode="edge")
-    return np.convolve(pad, k, mode="valid")
-
-
 def _base_offsets(sm: _SiteModel, drv: _Driver, edge_id: int, from_node: int) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Drive-side lane offset (N,) along an oriented edge (left positive, m), and its bounds
     (lo, hi) (N,) that keep the vehicle body ≥ 0.7 m inside the ragged edges.
@@ -302,12 +263,12 @@ def _base_offsets(sm: _SiteModel, drv: _Driver, edge_id: int, from_node: int) ->
     narrow = lo > hi
     mid = 0.5 * (hl - hr)
     lo, hi = np.where(narrow, mid, lo), np.where(narrow, mid, hi)
-    side = _smooth(hr if sm.drive_sign < 0 else hl, 120)
-    base = sm.drive_sign * drv.lane_frac * side if sm.net.edges[edge_id].lanes >= 2 else _smooth(mid, 120)
-    kc = _smooth(_curvature(c), 20)
+    side = smooth(hr if sm.drive_sign < 0 else hl, 120)
+    base = sm.drive_sign * drv.lane_frac * side if sm.net.edges[edge_id].lanes >= 2 else smooth(mid, 120)
+    kc = smooth(curvature(c), 20)
     room = 1.0 / np.maximum(np.abs(kc), 1e-6) - 1.1 * drv.cls.min_turn_radius_m  # allowed shift inwards
     base = np.where(kc > 0, np.minimum(base, room), np.maximum(base, -room))
-    base = _smooth(base, 40)
+    base = smooth(base, 40)
     base = np.where(kc > 0, np.minimum(base, room), np.maximum(base, -room))
     base = np.clip(base, lo, hi)
     out = (base, lo, hi)
@@ -339,7 +300,7 @@ def _road_piece(
     if i1 - i0 < 2:
         return None
     sl = slice(i0, i1 + 1)
-    t = _tangents(c)[sl]
+    t = tangents(c, eps=_TANGENT_EPS)[sl]
     base, lo, hi = _base_offsets(sm, drv, edge_id, from_node)
     n = i1 - i0 + 1
     sp = np.arange(n) * _DS_M
@@ -355,10 +316,10 @@ def _road_piece(
 
 def _feasible(pts: FloatArray, r_min: float) -> float:
     """Largest |κ|·r_min along a transition (≤ 1 means drivable by the class)."""
-    rs, _, _ = _resample(pts)
+    rs, _, _ = resample_arclength(pts, _DS_M, round_up=False)
     if len(rs) < 5:
         return 0.0
-    return float(np.max(np.abs(_curvature(rs)))) * r_min
+    return float(np.max(np.abs(curvature(rs)))) * r_min
 
 
 def _transition(
@@ -541,8 +502,8 @@ def _build_plan(
                 cap = np.full(len(tr), drv.v_des)
                 tp = _Piece(tr, cap, np.full(len(tr), tc, np.int8), decision=len(sm.adj[nxt]) >= 3 or node.kind == "roundabout")
                 if deg >= 3 or node.kind == "roundabout":
-                    h_in = _tangents(tr[:3])[0]
-                    h_out = _tangents(tr[-3:])[-1]
+                    h_in = tangents(tr[:3], eps=_TANGENT_EPS)[0]
+                    h_out = tangents(tr[-3:], eps=_TANGENT_EPS)[-1]
                     turn = abs(math.atan2(h_in[0] * h_out[1] - h_in[1] * h_out[0], float(np.dot(h_in, h_out))))
                     if turn > math.radians(25) or node.kind == "roundabout":
                         tp.cap[:] = drv.v_turn
@@ -670,7 +631,7 @@ def _assemble(pieces: Sequence[_Piece], drv: _Driver, ends_at_exit: bool,
     idx_map = np.cumsum(keep) - 1
     pts, cap, task, decision = pts[keep], cap[keep], task[keep], decision[keep]
     stop_raw = [(int(idx_map[i]), d) for i, d in stop_raw]
-    rs, s_in, s_out = _resample(pts)
+    rs, s_in, s_out = resample_arclength(pts, _DS_M, round_up=False)
     # light smoothing of joins (keep the ends fixed)
     if len(rs) > 9:
         w = np.ones(5) / 5.0
@@ -692,7 +653,7 @@ def _assemble(pieces: Sequence[_Piece], drv: _Driver, ends_at_exit: bool,
         for i, d in mood_stops:
             stops_d.setdefault(i, d)
     stops = sorted(stops_d.items())
-    kappa = np.abs(_curvature(rs))
+    kappa = np.abs(curvature(rs))
     v = np.minimum(cap_u, drv.v_des)
     kk = np.maximum(kappa, 1e-6)
     v = np.minimum(v, np.sqrt(drv.a_lat / kk))

@@ -19,7 +19,6 @@ Entry point: :func:`site_from_map`.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,6 +28,7 @@ import numpy as np
 import numpy.typing as npt
 from shapely.geometry.base import BaseGeometry
 
+from model_export.world.polyline import arclength, resample_arclength
 from model_export.world.roadnet import Edge, Node, NodeKind, RoadNetwork, Site
 from service.maps import SiteMap, render_bitmap
 
@@ -200,13 +200,10 @@ def _smooth_polyline(pts: FloatArray, window: int) -> FloatArray:
 
 
 def _resample(pts: FloatArray, step: float) -> FloatArray:
-    seg = np.hypot(*np.diff(pts, axis=0).T)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] <= step:
+    """Spacing ≤ ``step`` (repeated vertices kept); a path no longer than ``step`` becomes its two ends."""
+    if arclength(pts)[-1] <= step:
         return np.array([pts[0], pts[-1]])
-    n = max(2, int(math.ceil(s[-1] / step)) + 1)
-    t = np.linspace(0.0, s[-1], n)
-    return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)
+    return resample_arclength(pts, step, round_up=True)[0]
 
 
 def network_from_drivable(drivable: BaseGeometry, *, seed: int = 0, cfg: NetworkConfig | None = None) -> RoadNetwork:

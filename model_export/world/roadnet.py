@@ -1,4 +1,4 @@
-"""The road-network contract between the site generator (``sites.py``) and the driver model (``driving.py``).
+"""The road-network contract between the site generator (``layout.py``, ``generator.py``) and the driver model.
 
 All coordinates are in the **site frame** (metres, +x east, +y north). A ``RoadNetwork`` is a
 graph: nodes are junctions, pads and road ends; edges are roads with a sampled centreline.

@@ -1,4 +1,4 @@
-"""Reading and writing the tracks format (DESIGN.md §4).
+"""Reading and writing the tracks format (docs/design.md §Tracks format).
 
 A tracks table is a dict of equal-length 1-D column arrays, one row per (track, time):
 
