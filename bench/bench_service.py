@@ -32,7 +32,6 @@ import argparse
 import json
 import math
 import os
-import re
 import signal
 import socket
 import statistics
@@ -235,17 +234,22 @@ def client(url: str, maps: Path, seconds: float, connections: int, requests: str
 
     def stage_sums() -> dict[str, tuple[float, float]]:
         """(sum s, count) per stage and for the server-side /predict duration, from GET /metrics."""
-        out: dict[str, tuple[float, float]] = {}
+        from prometheus_client.parser import text_string_to_metric_families
+
         sums: dict[str, float] = {}
-        for line in httpx.get(url + "/metrics", timeout=10).text.splitlines():
-            m = re.match(r'mmp_(?:stage_duration|http_request_duration)_seconds_(sum|count)\{(?:stage|route)="([^"]+)"', line)
-            if m:
-                key, v = m.group(2), float(line.rsplit(" ", 1)[1])
-                if m.group(1) == "sum":
-                    sums[key] = v
-                else:
-                    out[key] = (sums.get(key, 0.0), v)
-        return out
+        counts: dict[str, float] = {}
+        for fam in text_string_to_metric_families(httpx.get(url + "/metrics", timeout=10).text):
+            if fam.name not in ("mmp_stage_duration_seconds", "mmp_http_request_duration_seconds"):
+                continue
+            for sample in fam.samples:
+                key = sample.labels.get("stage") or sample.labels.get("route")
+                if key is None:
+                    continue
+                if sample.name.endswith("_sum"):
+                    sums[key] = sums.get(key, 0.0) + sample.value
+                elif sample.name.endswith("_count"):
+                    counts[key] = counts.get(key, 0.0) + sample.value
+        return {k: (sums.get(k, 0.0), v) for k, v in counts.items()}
 
     for name, fn, bodies, max_n in (("agents1", sequential_raw, singles, 3000), ("agents32", sequential_raw, b32s, 1000),
                                     ("agents1_httpx", sequential, singles, 3000)):
