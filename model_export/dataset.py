@@ -1,6 +1,6 @@
 """Samples from tracks: extraction, the by-site split, pre-rendered rasters, the manifest.
 
-Tracks (DESIGN.md §4) — one row per state: ``site_id, track_id, t, x, y, heading, speed,
+Tracks (docs/design.md §Tracks format) — one row per state: ``site_id, track_id, t, x, y, heading, speed,
 accel, yaw_rate, length, width, vehicle_type`` in the site frame — plus the sites' GeoJSON
 maps become samples in the format of :mod:`model_export.samples`:
 

@@ -12,7 +12,7 @@ by :mod:`model_export.realgeom`), for the physics baselines — EKF (CTRA), cons
 * **breakdowns**: per horizon (2, 4, 6 s), per vehicle type, per place (junction / pad / bend / road,
   :mod:`model_export.places`), per input quality of the split as fed (clean / degraded history), per manoeuvre
   and drive side; **junction coverage** (some mode takes the branch the vehicle took);
-* the share of modes off drivable ground, raw and after the service's filter (:func:`service.drivable.filter_modes`);
+* the share of modes off drivable ground, raw and after the service's filter (:func:`service.decode.decode`);
 * with ``--feeds``: the same windows re-fed at each input quality (:mod:`model_export.feedclass`), minADE per
   class and against clean 2 Hz;
 * with ``--stability``: top-mode shifts under 1 cm / 1 mrad perturbations and between predictions 0.5 s apart
@@ -43,7 +43,7 @@ from model_export import metrics
 from model_export.baselines import constant_turn_rate, constant_velocity, ekf_ctra
 from model_export.places import PLACES, SiteNodes, classify_places, junction_coverage, site_nodes
 from model_export.samples import MANOEUVRES, VEHICLE_TYPES, SampleSet, model_inputs
-from service.drivable import filter_modes
+from service.decode import decode
 from service.drive_side import mirror_agent_xy
 from service.geometry import agent_to_site_batch
 from service.maps import SiteMap, load_maps_dir
@@ -53,7 +53,7 @@ from service.render import draw_modes, encode_png
 if TYPE_CHECKING:
     from service.model import LoadedModel
 
-MISS_THRESHOLD_M = metrics.MISS_THRESHOLD_M
+
 HORIZONS_S = (2.0, 4.0, 6.0)
 WAYMO_TIMES_S = (3.0, 6.0)
 BASELINES = ("ekf", "constant_velocity", "ctrv")
@@ -141,12 +141,11 @@ def offroad(
     failed = np.zeros(n, dtype=bool)
     pose = ds.arrays["pose"]
     site_idx = ds.arrays["site"]
-    paths = agent_to_site_batch(pred.traj, pose)
-    skip = 0.5 * ds.arrays["length_m"].astype(np.float64)
     for s in np.unique(site_idx):
         sel = np.flatnonzero(site_idx == s)
-        res = filter_modes(sites[site_names[int(s)]], pose[sel, :2], paths[sel], pred.probs[sel], skip[sel])
-        ok[sel], filt[sel], failed[sel] = res.drivable, res.probabilities, res.all_failed
+        dec = decode(sites[site_names[int(s)]], pred.traj[sel], pred.probs[sel], pose[sel],
+                     ds.arrays["length_m"][sel])  # the service's own decode and filter
+        ok[sel], filt[sel], failed[sel] = dec.drivable, dec.probability, dec.all_failed
     return ok, filt, failed
 
 
@@ -184,7 +183,7 @@ def _group_metrics(pred: Prediction, gt: npt.NDArray[np.float64], groups: dict[s
     """minADE / minFDE / miss rate / samples per non-empty group."""
     ade = metrics.min_ade(pred.traj, gt)
     fde = metrics.min_fde(pred.traj, gt)
-    miss = metrics.miss_rate(pred.traj, gt, MISS_THRESHOLD_M)
+    miss = metrics.miss_rate(pred.traj, gt, metrics.MISS_THRESHOLD_M)
     return {g: {"minADE": float(ade[sel].mean()), "minFDE": float(fde[sel].mean()), "miss_rate": float(miss[sel].mean()),
                 "samples": int(sel.sum())} for g, sel in groups.items() if sel.any()}
 
@@ -196,7 +195,7 @@ def per_horizon(pred: Prediction, gt: npt.NDArray[np.float64], step_s: float) ->
         k = int(round(t / step_s))
         if k > gt.shape[1]:
             continue
-        s = metrics.summarise(pred.traj[:, :, :k], gt[:, :k], threshold_m=MISS_THRESHOLD_M)
+        s = metrics.summarise(pred.traj[:, :, :k], gt[:, :k], threshold_m=metrics.MISS_THRESHOLD_M)
         out[f"{t:g}s"] = {"minADE": s["min_ade"], "minFDE": s["min_fde"], "miss_rate": s["miss_rate"], "samples": s["n"]}
     return out
 
@@ -205,7 +204,7 @@ def score(pred: Prediction, ctx: SetContext) -> dict[str, Any]:
     """Every figure of one method on one sample set (see the module docstring)."""
     ds, gt = ctx.ds, ctx.gt
     step_s = float(ds.meta.get("step_s", 0.5))
-    s = metrics.summarise(pred.traj, gt, pred.probs, threshold_m=MISS_THRESHOLD_M)
+    s = metrics.summarise(pred.traj, gt, pred.probs, threshold_m=metrics.MISS_THRESHOLD_M)
     ok, filt, failed = offroad(pred, ds, ctx.sites, ctx.site_names)
     n, m = ok.shape
     top_off = ~ok[np.arange(n), np.argmax(filt, axis=1)]
@@ -322,7 +321,7 @@ def feed_classes(cols: dict[str, npt.NDArray[Any]] | None, ds: SampleSet, sites:
             traj, probs = predict_model(path, fs, drive_side=drive_side)
             preds.append(Prediction(mname, traj, probs))
         for pr in preds:
-            s = metrics.summarise(pr.traj, gt, threshold_m=MISS_THRESHOLD_M)
+            s = metrics.summarise(pr.traj, gt, threshold_m=metrics.MISS_THRESHOLD_M)
             out["methods"].setdefault(pr.method, {})[name] = {"minADE": s["min_ade"], "minFDE": s["min_fde"],
                                                               "miss_rate": s["miss_rate"]}
     for d in out["methods"].values():
@@ -398,7 +397,7 @@ def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path,
 
     report_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = report_dir / "figures"
-    res: dict[str, Any] = {"raster_preset": preset, "miss_threshold_m": MISS_THRESHOLD_M, "drive_side": drive_side,
+    res: dict[str, Any] = {"raster_preset": preset, "miss_threshold_m": metrics.MISS_THRESHOLD_M, "drive_side": drive_side,
                            "models": {k: str(v) for k, v in models.items()}, "targets": TARGETS}
     parts = [("test", data)] + ([("real", real)] if real is not None else [])
     for key, folder in parts:

@@ -197,7 +197,7 @@ def predict(
     return np.concatenate(trajs), np.concatenate(probs)
 
 
-def evaluate(model: MTPNet, ds: SampleSet, batch: int = 256, max_samples: int | None = None) -> dict[str, Any]:
+def validation_metrics(model: MTPNet, ds: SampleSet, batch: int = 256, max_samples: int | None = None) -> dict[str, Any]:
     """Metrics of :func:`model_export.metrics.summarise` (minADE, minFDE, miss rate, brier-minFDE, top-1)."""
     traj, probs = predict(model, ds, batch, max_samples)
     gt = np.asarray(ds.arrays["future"][: traj.shape[0]], dtype=np.float64)
@@ -399,7 +399,7 @@ def _train(cfg: TrainConfig, resume: bool, ranks: distributed.Ranks) -> dict[str
         bar.close()
         train_s = time.perf_counter() - t_epoch
         t_val = time.perf_counter()
-        val = evaluate(model, val_ds, cfg.val_batch, cfg.max_val_samples) if len(val_ds) and ranks.main else {}
+        val = validation_metrics(model, val_ds, cfg.val_batch, cfg.max_val_samples) if len(val_ds) and ranks.main else {}
         val_s = time.perf_counter() - t_val
         elapsed_s += val_s
         epoch += 1
@@ -468,7 +468,8 @@ def _train(cfg: TrainConfig, resume: bool, ranks: distributed.Ranks) -> dict[str
     return summary
 
 
-def _parse(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
+def parse_args(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
+    """The CLI arguments → (the training configuration, whether to resume)."""
     d = TrainConfig()
     ap = argparse.ArgumentParser(prog="python -m model_export.train", description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", required=True, help="samples folder, e.g. DATA/samples/cpu96")
@@ -527,7 +528,7 @@ def _parse(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI entry point; returns the exit status."""
     try:
-        cfg, resume = _parse(argv)
+        cfg, resume = parse_args(argv)
         summary = train(cfg, resume=resume)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -124,6 +124,14 @@ def paths_drivable(
     return ok.reshape(n, m)
 
 
+def normalise_rows(probabilities: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """(N, M) → float64 rows clipped at 0 and scaled to sum to 1 (a row of zeros becomes uniform): the one
+    normalisation of model probabilities, for the raw answer and before the filter."""
+    p = np.clip(np.asarray(probabilities, dtype=np.float64), 0.0, None)
+    total = p.sum(axis=1, keepdims=True)
+    return np.divide(p, total, out=np.full_like(p, 1.0 / max(1, p.shape[1])), where=total > 0)
+
+
 def renormalise(
     probabilities: npt.ArrayLike, drivable: npt.ArrayLike
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
@@ -136,9 +144,7 @@ def renormalise(
     ok = np.asarray(drivable, dtype=bool)
     if p.shape != ok.shape or p.ndim != 2:
         raise ValueError(f"probabilities {p.shape} and drivable {ok.shape} must both be (N, M)")
-    p = np.clip(p, 0.0, None)
-    raw_sum = p.sum(axis=1, keepdims=True)
-    raw = np.divide(p, raw_sum, out=np.full_like(p, 1.0 / max(1, p.shape[1])), where=raw_sum > 0)
+    raw = normalise_rows(p)
     kept = np.where(ok, raw, 0.0)
     kept_sum = kept.sum(axis=1, keepdims=True)
     all_failed = kept_sum[:, 0] <= 0.0

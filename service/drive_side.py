@@ -21,15 +21,15 @@ these functions; a model with ``drive_side`` None gets its inputs as they are.
 
 from __future__ import annotations
 
-from typing import Any, Literal, TypeVar
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 
+from service.geometry import DriveSide
 from service.raster import RasterSpec
 
-DriveSide = Literal["right", "left"]
 F = TypeVar("F", bound=np.floating[Any])
 DRIVE_SIDES: tuple[DriveSide, DriveSide] = ("right", "left")
 

@@ -1,6 +1,6 @@
 """Frames, projection and SE(2) helpers shared by training, evaluation and serving.
 
-Frames (DESIGN.md §3):
+Frames (docs/design.md §Frames):
 
 * **Site frame** — metres, +x east, +y north, origin at the site's ``origin``.
   Headings are radians counter-clockwise from +x (east).
@@ -14,13 +14,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 from pyproj import CRS, Transformer
 
 FloatArray = npt.NDArray[np.float64]
+
+#: Which side of the road traffic keeps to at a site (a site map property; a model may declare the side it was
+#: trained for, see :mod:`service.drive_side`).
+DriveSide = Literal["right", "left"]
 
 
 def wrap_angle(angle_rad: npt.ArrayLike) -> Any:
@@ -105,6 +109,9 @@ def _check_lonlat(lon_deg: float, lat_deg: float, what: str = "origin") -> None:
         raise ValueError(f"{what}: latitude {lat_deg!r} is outside [-90, 90] degrees")
 
 
+_CONVERGENCE_STEP_DEG = 1e-5
+
+
 @dataclass(frozen=True)
 class SiteProjection:
     """Transverse Mercator projection between WGS84 lon/lat (degrees) and a site frame (metres)."""
@@ -134,13 +141,19 @@ class SiteProjection:
         lon, lat = self._inv.transform(np.asarray(x_m, dtype=np.float64), np.asarray(y_m, dtype=np.float64))
         return np.asarray(lon, dtype=np.float64), np.asarray(lat, dtype=np.float64)
 
-    def grid_convergence_rad(self, lon_deg: float, lat_deg: float) -> float:
-        """Angle (rad, CCW) from true east to the site frame's +x at a point.
+    def to_site_with_convergence(self, lon_deg: npt.ArrayLike, lat_deg: npt.ArrayLike
+                                 ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """lon/lat degrees → site-frame x, y metres and the grid convergence (rad, CCW) at each point: the angle
+        from true east to the site frame's +x, from the projected direction of a 1e-5° step east.
 
-        A heading measured CCW from true east becomes ``heading + convergence`` in the site
-        frame. It is zero on the central meridian and below 1e-3 rad within a few km.
+        A heading measured CCW from true east becomes ``heading + convergence`` in the site frame. It is zero on
+        the central meridian and below 1e-3 rad within a few km.
         """
-        x0, y0 = self.to_site(lon_deg, lat_deg)
-        d = 1e-5
-        x1, y1 = self.to_site(lon_deg + d, lat_deg)
-        return float(math.atan2(float(y1 - y0), float(x1 - x0)))
+        lon = np.asarray(lon_deg, dtype=np.float64)
+        x, y = self.to_site(lon, lat_deg)
+        x1, y1 = self.to_site(lon + _CONVERGENCE_STEP_DEG, lat_deg)
+        return x, y, np.arctan2(y1 - y, x1 - x)
+
+    def grid_convergence_rad(self, lon_deg: float, lat_deg: float) -> float:
+        """Angle (rad, CCW) from true east to the site frame's +x at one point (:meth:`to_site_with_convergence`)."""
+        return float(self.to_site_with_convergence(lon_deg, lat_deg)[2])

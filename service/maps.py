@@ -1,6 +1,6 @@
 """Site maps: load and validate ``maps/<site_id>.geojson`` into a :class:`SiteMap`.
 
-Contract (DESIGN.md §4): a GeoJSON FeatureCollection (lon/lat, RFC 7946) with a foreign
+Contract (`docs/design.md` §Map contract): a GeoJSON FeatureCollection (lon/lat, RFC 7946) with a foreign
 member ``site`` = {id, name, origin {lon, lat}, drive_side}; features of class
 ``drivable`` or ``non_drivable`` with Polygon / MultiPolygon geometry. Drivable ground is
 the union of ``drivable`` features minus the union of ``non_drivable`` ones; everything
@@ -39,7 +39,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from operator import itemgetter
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import cv2
 import numpy as np
@@ -50,14 +50,13 @@ from shapely.geometry.base import BaseGeometry
 from shapely.strtree import STRtree
 from shapely.validation import explain_validity
 
-from service.geometry import SiteProjection
+from service.geometry import DriveSide, SiteProjection
 
 log = logging.getLogger(__name__)
 
 DEFAULT_BITMAP_PIXEL_SIZE_M = 0.5
 TILE_SIZE_M = 50.0
 SITE_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
-DriveSide = Literal["right", "left"]
 
 
 @dataclass(frozen=True)

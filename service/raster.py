@@ -1,6 +1,6 @@
 """The one rasterizer, shared by training, evaluation and serving.
 
-Image conventions (DESIGN.md §3): an agent-centred RGB ``uint8`` image of ``size_px`` ×
+Image conventions (docs/design.md §Frames): an agent-centred RGB ``uint8`` image of ``size_px`` ×
 ``size_px``; the agent's newest position sits at ``agent_px`` = (column from the left,
 row from the bottom) and its heading points **up**. Drivable ground is (255, 255, 255),
 non-drivable (0, 0, 0); the target's box K steps back is red (255·b, 0, 0) with brightness

@@ -4,7 +4,7 @@ command that writes their JSON Schema files::
     python -m service.schemas --out schemas/          # write
     python -m service.schemas --out schemas/ --check  # exit 1 when the committed files drifted
 
-Frames and units (DESIGN.md §3): site frame metres (+x east, +y north from the site origin),
+Frames and units (docs/design.md §Frames): site frame metres (+x east, +y north from the site origin),
 WGS84 lon/lat degrees, headings radians counter-clockwise from east, seconds, m/s, m/s², rad/s.
 """
 
@@ -293,7 +293,7 @@ class ModelDescription(ModelMetadata):
     runtime: RuntimeInfo
 
 
-# ----------------------------------------------------------------------------- map file (DESIGN.md §4)
+# ----------------------------------------------------------------------------- map file (docs/design.md §Map contract)
 
 Position = Annotated[list[float], Field(min_length=2, max_length=3, description="[lon, lat] degrees (an altitude is ignored).")]
 LinearRing = Annotated[list[Position], Field(min_length=4, description="Closed ring: first position == last.")]

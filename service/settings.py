@@ -3,7 +3,7 @@
 Every field below is an environment variable ``MMP_<FIELD NAME IN CAPITALS>``, e.g.
 ``MMP_MODEL_PATH=/models/m5.onnx MMP_PORT=8080 python -m service``. Relative paths are
 taken from the working directory (the README's serve command runs from the repository
-root). `docs/api.md` ("Settings") has the same table.
+root). `docs/operations.md` §Settings is generated from this class (`tools/gen_operations_doc.py`).
 """
 
 from __future__ import annotations

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -110,17 +109,15 @@ def test_shape_guards() -> None:
         ekf_ctra(arc_history(1.0, 0.0)[None], pose=np.zeros((2, 3)))
 
 
-def test_fast_enough_for_ten_thousand() -> None:
+def test_ten_thousand_noisy_histories() -> None:
+    """10 000 noisy histories, a third of them with missing positions, all get finite predictions (bench/ times it)."""
     rng = np.random.default_rng(0)
     base = arc_history(5.0, 0.05)
     hist = np.repeat(base[None], 10_000, axis=0)
     hist[:, :, 1:3] += rng.normal(0, 0.3, size=(10_000, 6, 2))
     hist[:, :, 4] = np.abs(hist[:, :, 4] + rng.normal(0, 0.5, size=(10_000, 6)))
     hist[::3, :2] = np.nan
-    t0 = time.perf_counter()
     out = ekf_ctra(hist)
     cv = constant_velocity(hist)
-    dt = time.perf_counter() - t0
     assert out.shape == cv.shape == (10_000, 1, H, 2)
     assert np.isfinite(out).all()
-    assert dt < 10.0

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -121,23 +120,6 @@ def test_demo_berm(demo: SiteMap) -> None:
     lane_right = straight - (np.minimum(1.0, t / 2.0) * 8.0)[:, None] * left
     ok = paths_drivable(demo, np.array([[x0, y0]]), np.stack([straight, lane_left, lane_right])[None], skip_m=4.5)
     assert ok.tolist() == [[False, True, True]]
-
-
-def test_fast_enough(demo: SiteMap) -> None:
-    rng = np.random.default_rng(0)
-    n = 200
-    xs = rng.uniform(-300, 240, n)
-    start = np.stack([xs, 12 * np.sin(xs / 90.0)], axis=1)
-    steps = rng.normal([3.0, 0.0], [1.0, 0.5], (n, 5, 12, 2))
-    paths = start[:, None, None, :] + np.cumsum(steps, axis=2)
-    probs = np.full((n, 5), 0.2)
-    filter_modes(demo, start, paths, probs, skip_m=4.5)
-    t0 = time.perf_counter()
-    for _ in range(3):
-        filter_modes(demo, start, paths, probs, skip_m=4.5)
-    per_agent_ms = (time.perf_counter() - t0) / 3 / n * 1e3
-    # ~0.02 ms on an idle core; the bound leaves room for a loaded CI machine.
-    assert per_agent_ms < 1.0, per_agent_ms
 
 
 def test_trim_starts_matches_shapely_substring() -> None:

@@ -234,6 +234,7 @@ def test_sample_set_drive_sides(tmp_path: Path) -> None:
     assert ds2.site_drive_sides() == ["right", "left"]
 
 
+@pytest.mark.slow  # trains and exports a model
 def test_training_for_one_drive_side(tmp_path: Path) -> None:
     import torch
 

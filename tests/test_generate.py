@@ -13,6 +13,8 @@ from model_export.world.tracks_io import read_tracks
 from service.maps import load_maps_dir
 from service.raster import DEFAULT_PRESET
 
+pytestmark = pytest.mark.slow  # generates small worlds end to end
+
 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:

@@ -108,6 +108,7 @@ def test_loss_shape_guards() -> None:
         mtp_loss(torch.zeros(2, 3, H, 2), torch.zeros(2, 2), torch.zeros(2, H, 2))
 
 
+@pytest.mark.slow  # trains a network to overfit
 def test_overfit_small_set() -> None:
     """The network + loss can memorise 8 samples (low minADE) within 200 steps."""
     torch.manual_seed(0)

@@ -155,6 +155,7 @@ def test_subpixel_box_coverage_is_its_area() -> None:
         assert img[:, :, 0].min() == 255  # red: full brightness box over white ground
 
 
+@pytest.mark.slow  # many full-size rasters
 def test_subpixel_raster_moves_a_little_for_a_tiny_pose_change() -> None:
     """1 cm of translation or 1 mrad of rotation changes a v2 raster by a fraction of a level per edge pixel,
     while a v1 raster may flip whole pixels."""

@@ -30,6 +30,8 @@ from service.__main__ import main
 from service.api import create_app
 from service.settings import Settings
 
+pytestmark = pytest.mark.slow  # real servers, reloads and threads under load
+
 TOKEN = "s3cret-token-for-tests"
 AUTH = {"authorization": f"Bearer {TOKEN}"}
 
@@ -256,6 +258,7 @@ import sys, threading
 import numpy as np
 from service.drivable import filter_modes
 from service.maps import load_site_map
+
 site = load_site_map(sys.argv[1])
 x0, y0, x1, y1 = site.bounds_m
 def work(seed):

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from prometheus_client.parser import text_string_to_metric_families
 from service_helpers import (
     REPO,
     AppClient,
@@ -419,7 +420,8 @@ def test_metrics(client: AppClient) -> None:
     for stage in ("validate", "rasterize", "queue", "infer", "filter", "serialize"):
         assert f'mmp_stage_duration_seconds_count{{stage="{stage}"}}' in text
     assert 'le="0.001"' in text and 'le="0.005"' in text and 'le="0.0015"' in text
-    assert 'route="/predict",method="POST",status="200"' in text
+    requests = next(f for f in text_string_to_metric_families(text) if f.name == "mmp_http_requests")
+    assert {"route": "/predict", "method": "POST", "status": "200"} in [s.labels for s in requests.samples]
     assert 'route="<unmatched>"' in text and "/nope" not in text
     assert "metrics-agent-7" not in text
     # every sample line parses as "name{labels} value"

@@ -1,8 +1,7 @@
 """End to end: a real ``python -m service`` (uvicorn) on a free 127.0.0.1 port, driven over HTTP.
 
 Runs against the fixture model; the last block repeats the main checks on the committed default
-model ``models/default.onnx`` (or ``$MMP_TEST_DEFAULT_MODEL``) and is skipped only while that file does not
-exist yet.
+model ``models/default.onnx`` (or ``$MMP_TEST_DEFAULT_MODEL``).
 """
 
 from __future__ import annotations
@@ -20,6 +19,7 @@ from typing import Any
 
 import httpx
 import pytest
+from prometheus_client.parser import text_string_to_metric_families
 from service_helpers import (
     REPO,
     body,
@@ -111,11 +111,12 @@ def test_every_endpoint(server: Server) -> None:
 
 def test_batch_of_64(server: Server) -> None:
     def batch_metrics() -> tuple[int, int, float]:
-        lines = server.http.get("/metrics").text.splitlines()
-        le16 = next(ln for ln in lines if ln.startswith('mmp_inference_batch_agents_bucket{le="16"}'))
-        count = next(ln for ln in lines if ln.startswith("mmp_inference_batch_agents_count"))
-        total = next(ln for ln in lines if ln.startswith("mmp_inference_batch_agents_sum"))
-        return int(le16.split()[-1]), int(count.split()[-1]), float(total.split()[-1])
+        text = server.http.get("/metrics").text
+        family = next(f for f in text_string_to_metric_families(text) if f.name == "mmp_inference_batch_agents")
+        le16 = next(s.value for s in family.samples if s.name.endswith("_bucket") and float(s.labels["le"]) == 16)
+        count = next(s.value for s in family.samples if s.name.endswith("_count"))
+        total = next(s.value for s in family.samples if s.name.endswith("_sum"))
+        return int(le16), int(count), float(total)
 
     le16_0, count_0, sum_0 = batch_metrics()
     agents = _agents(64)
@@ -249,8 +250,7 @@ def test_sigterm_drains_then_exits(server: Server) -> None:
 
 @pytest.fixture(scope="module")
 def default_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    if not DEFAULT_MODEL.is_file():
-        pytest.skip(f"{DEFAULT_MODEL} does not exist yet (the training side commits it)")
+    assert DEFAULT_MODEL.is_file(), f"the shipped model {DEFAULT_MODEL} is missing"
     s = _serve(tmp_path_factory.mktemp("e2e-default"), DEFAULT_MODEL, MMP_DRAIN_DELAY_S="0")
     yield s
     s.stop()

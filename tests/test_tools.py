@@ -6,6 +6,7 @@ import importlib.util
 import json
 import os
 import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -22,34 +23,48 @@ def _report_module() -> Any:
     return mod
 
 
+# Stands in for python: parses its arguments with the trainer's own parser (model_export.train.parse_args), records
+# the configuration it would train with in OUT/calls.jsonl and creates OUT/last.pt.
 FAKE_TRAIN = """#!/usr/bin/env bash
-# stands in for python: records its arguments in OUT/calls and creates OUT/last.pt
-out=""; prev=""
-for a in "$@"; do [ "$prev" = "--out" ] && out="$a"; prev="$a"; done
-mkdir -p "$out"; echo "$*" >> "$out/calls"; touch "$out/last.pt"
+shift 2  # -m model_export.train
+exec "{python}" -c '
+import json, pathlib, sys
+from model_export.train import parse_args
+cfg, resume = parse_args(sys.argv[1:])
+out = pathlib.Path(cfg.out); out.mkdir(parents=True, exist_ok=True)
+with open(out / "calls.jsonl", "a") as f:
+    f.write(json.dumps({{"modes": cfg.modes, "epochs": cfg.epochs, "lr": cfg.lr, "threads": cfg.threads,
+                        "data": cfg.data, "resume": resume, "budget_min": cfg.budget_min}}) + "\\n")
+(out / "last.pt").touch()
+' "$@"
 """
 
 
+def _calls(runs: Path, m: int) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in (runs / f"m{m}" / "calls.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.slow  # runs the Table 1 script: eight trainer starts
 def test_train_table1_legs_resume_and_threads(tmp_path: Path) -> None:
+    """Each model trains in two legs (10 then 20 epochs, the second resuming the first) at the recipe's learning
+    rate; the cores are shared out within a group; a rerun resumes every leg."""
     fake = tmp_path / "fake_python"
-    fake.write_text(FAKE_TRAIN)
+    fake.write_text(FAKE_TRAIN.format(python=sys.executable))
     fake.chmod(0o755)
     runs = tmp_path / "runs"
-    env = {**os.environ, "PYTHON": str(fake), "MODEL_GROUPS": "5;1 2"}
+    env = {**os.environ, "PYTHON": str(fake), "MODEL_GROUPS": "5;1 2", "PYTHONPATH": str(ROOT)}
     done = subprocess.run(["bash", str(ROOT / "tools" / "train_table1.sh"), "data/x", str(runs)], env=env,
-                          capture_output=True, text=True, timeout=60, check=True)
-    assert "done:" in done.stdout
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
     for m, threads in ((5, 2), (1, 1), (2, 1)):
-        calls = (runs / f"m{m}" / "calls").read_text().splitlines()
-        assert len(calls) == 2, calls
-        first, second = calls
-        assert f"--modes {m} --epochs 10 " in first and "--resume" not in first
-        assert f"--modes {m} --epochs 20 " in second and second.endswith("--resume")
-        assert all(f"--threads {threads} " in c and "--lr 3e-3" in c and "--data data/x" in c for c in calls)
-    # a rerun resumes every leg (the trainer itself turns a finished leg into a no-op)
+        first, second = _calls(runs, m)
+        assert (first["modes"], first["epochs"], first["resume"]) == (m, 10, False)
+        assert (second["modes"], second["epochs"], second["resume"]) == (m, 20, True)
+        for c in (first, second):
+            assert (c["threads"], c["lr"], c["data"], c["budget_min"]) == (threads, 3e-3, "data/x", None)
     subprocess.run(["bash", str(ROOT / "tools" / "train_table1.sh"), "data/x", str(runs)], env=env,
-                   capture_output=True, text=True, timeout=60, check=True)
-    assert all(c.endswith("--resume") for c in (runs / "m5" / "calls").read_text().splitlines()[2:])
+                   capture_output=True, text=True, timeout=120, check=True)
+    assert all(c["resume"] for c in _calls(runs, 5)[2:]) and len(_calls(runs, 5)) == 4
 
 
 def _epoch(e: int, ade: float) -> dict[str, Any]:

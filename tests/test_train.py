@@ -14,6 +14,8 @@ from model_export.samples import SampleSet
 from model_export.train import TrainConfig, batch_indices, lr_at, main, normalisation_stats, train
 from service.raster import RasterSpec
 
+pytestmark = pytest.mark.slow  # trains networks
+
 torch.set_num_threads(1)
 S, H, K = 32, 12, 6
 

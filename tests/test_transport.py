@@ -384,7 +384,10 @@ def test_small_transport_items(tmp: Path) -> None:
         assert r.status_code == 404
         raw = srv.log.read_bytes()
         assert "\u2028".encode() not in raw and all(line.isascii() for line in raw.splitlines())
-        assert any(r.get("path") == "/no/\u2028such" for r in srv.log_lines())
+        deadline = time.monotonic() + 5.0  # the access line is written after the response is sent
+        while not any(r.get("path") == "/no/\u2028such" for r in srv.log_lines()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert any(r.get("path") == "/no/\u2028such" for r in srv.log_lines()), srv.log_lines()[-5:]
 
         dup = b'{"site_id": "demo-pit", "site_id": "other", "agents": []}'
         r = httpx.post(srv.url + "/predict", content=dup, headers={"content-type": "application/json"})

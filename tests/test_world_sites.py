@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -197,16 +196,13 @@ def test_graph_kinds_and_leaves(sites: dict[int, Site]) -> None:
         assert seen == set(net.nodes)
 
 
-def test_bench_site_size_and_speed() -> None:
-    t0 = time.perf_counter()
+def test_bench_site_size() -> None:
     site = realistic_bench_site()
-    elapsed = time.perf_counter() - t0
     assert site.network.drivable is not None
     x0, y0, x1, y1 = site.network.drivable.bounds
     assert 1500 < x1 - x0 <= 3000 and 1000 < y1 - y0 <= 2000
     verts = sum(len(p.exterior.coords) + sum(len(r.coords) for r in p.interiors) for p in site.drivable_parts)
     assert verts > 5000
-    assert elapsed < 6.0  # ~1 s on a free core; loose for shared CI machines
 
 
 def test_size_validation() -> None:
@@ -230,6 +226,7 @@ def test_render_png(sites: dict[int, Site], tmp_path: Path) -> None:
     assert set(np.unique(plain[..., 0])) >= {0, 255}
 
 
+@pytest.mark.slow  # generates and measures several full-size sites
 def test_site_styles_shape_the_ground() -> None:
     """Road-dominated sites have real-mine road widths; pad-dominated ones are shaped by large open areas."""
     from model_export.world.geometry_stats import geometry_stats

@@ -4,8 +4,7 @@
 #   leg 1: 10 epochs, warm-up + cosine from 3e-3 down to 2 % of it;
 #   leg 2: resume from leg 1's last.pt with --epochs 20: the schedule is now the 20-epoch cosine, so the learning
 #          rate restarts at that schedule's midpoint (1.5e-3) and decays to 2 % again over epochs 11-20.
-# (Leg 2 was added when the 10-epoch models proved under-trained; keeping leg 1 as it was means the 10-epoch
-# runs are reused rather than retrained. The legs are deterministic given the seed.)
+# Leg 1's checkpoints are the 10-epoch models; the legs are deterministic given the seed.
 # A fixed epoch count rather than a wall-clock budget, so a model's training does not depend on what else the
 # machine was doing. MODEL_GROUPS (";"-separated) says which models train side by side; the 2 cores are shared out
 # evenly within a group (default: M = 5 alone on 2 threads, ~160 samples/s, ~4 min an epoch; then M = 1, 2, 3

@@ -1,0 +1,109 @@
+"""The routes: thin, each hands the body to the predictor or answers from the app state."""
+
+from __future__ import annotations
+
+from fastapi import Depends, FastAPI, Request
+from fastapi.responses import JSONResponse, Response
+
+from service.api.auth import require_admin
+from service.api.deps import PredictorDep, app_state, get_predictor, require_json
+from service.api.openapi import ERROR_401, ERROR_503, PREDICT_ERRORS, REQUEST_BODY
+from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
+from service.schemas import ErrorResponse, LiveResponse, ModelDescription, PredictResponse, ReadyResponse, SitesResponse
+
+
+def add_routes(app: FastAPI) -> None:
+    @app.post(
+        "/predict",
+        summary="Predict several 6-second futures per agent",
+        response_model=None,
+        responses={200: {"model": PredictResponse, "description": "Predictions in request order."}, **PREDICT_ERRORS},
+        openapi_extra=REQUEST_BODY,
+        tags=["prediction"],
+    )
+    async def predict(request: Request) -> Response:
+        """Modes sorted by probability (descending, summing to 1), trajectory points in the request's frame.
+
+        With `filter_non_drivable` (default) a mode whose path crosses non-drivable ground gets probability 0 and the
+        rest are renormalised; if every mode fails the raw probabilities stand and `warnings` says so.
+        """
+        # The predictor lookup is called, not declared as a dependency: FastAPI's dependency resolution costs
+        # ~0.1 ms a request, a fair share of a 1-agent prediction's overhead. The edge checked the token.
+        predictor = await get_predictor(request)
+        require_json(request)
+        body = await request.body()
+        data = await predictor.predict_and_trim(body, request.scope.get("mmp"))
+        return Response(data, media_type="application/json")
+
+    @app.post(
+        "/v1/render",
+        summary="PNG of the raster the model saw, with the predicted modes drawn on it",
+        response_class=Response,
+        responses={200: {"content": {"image/png": {}}, "description": "RGB PNG, 4x the raster size."}, **PREDICT_ERRORS},
+        openapi_extra=REQUEST_BODY,
+        tags=["prediction"],
+    )
+    async def render(request: Request, predictor: PredictorDep) -> Response:
+        """The same body as `/predict` with exactly one agent. Modes are shaded by probability (darkest = likeliest);
+        non-drivable ones are dashed orange with an X at their end."""
+        require_json(request)
+        body = await request.body()
+        png = await predictor.render(body, request.scope.get("mmp"))
+        return Response(png, media_type="image/png")
+
+    @app.get("/health/live", response_model=LiveResponse, tags=["operations"], summary="Liveness: the process is up")
+    async def live() -> LiveResponse:
+        """Never touches the model."""
+        return LiveResponse()
+
+    @app.get(
+        "/health/ready", response_model=ReadyResponse, tags=["operations"],
+        summary="Readiness: model and maps loaded, warmed up, not draining",
+        responses={503: {"model": ReadyResponse, "description": "Not ready; `reason` says why."}},
+    )
+    async def ready(request: Request) -> JSONResponse:
+        ok, reason = app_state(request).readiness()
+        if ok:
+            return JSONResponse({"status": "ready", "reason": None})
+        return JSONResponse({"status": "not_ready", "reason": reason}, status_code=503,
+                            headers={"Retry-After": str(app_state(request).settings.retry_after_s)})
+
+    @app.get(
+        "/metrics", tags=["operations"], summary="Prometheus metrics (text format 0.0.4)", response_class=Response,
+        responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text exposition."}},
+    )
+    async def metrics(request: Request) -> Response:
+        st = app_state(request)
+        if st.predictor is not None:
+            st.metrics.queue_depth.set(st.predictor.batcher.queued_agents)
+            st.metrics.preparing.set(st.predictor.batcher.admitted_agents - st.predictor.batcher.queued_agents)
+        st.metrics.ready.set(1 if st.readiness()[0] else 0)
+        return Response(st.metrics.render(), media_type=METRICS_CONTENT_TYPE)
+
+    @app.get(
+        "/v1/model", response_model=ModelDescription, tags=["model"],
+        summary="The model's metadata, file hash and evaluation figures", responses={503: ERROR_503},
+    )
+    async def model(predictor: PredictorDep) -> JSONResponse:
+        return JSONResponse(predictor.model.describe())
+
+    @app.get("/v1/sites", response_model=SitesResponse, tags=["model"], summary="Loaded sites", responses={503: ERROR_503})
+    async def sites(predictor: PredictorDep) -> JSONResponse:
+        return JSONResponse({"sites": [s.summary() for s in predictor.sites.values()]})
+
+    @app.post(
+        "/admin/reload-maps", tags=["operations"], summary="Reload the maps folder without a restart (as SIGHUP does)",
+        dependencies=[Depends(require_admin)],
+        responses={
+            200: {"description": "Reloaded: `sites` now served, `took_s`."},
+            401: ERROR_401,
+            403: {"model": ErrorResponse, "description": "Admin calls are disabled (MMP_API_TOKEN unset)."},
+            409: {"model": ErrorResponse, "description": "A map file is bad (named in `detail`); the maps already "
+                  "loaded keep serving."},
+            503: ERROR_503,
+        },
+    )
+    async def reload_maps(request: Request) -> JSONResponse:
+        """Reads every `*.geojson` of MMP_MAPS_DIR (the configured folder only: nothing in the request names a path)
+        and swaps the whole set in at once; requests already being prepared finish on the old maps."""
+        return JSONResponse(await app_state(request).reload_maps("admin"))

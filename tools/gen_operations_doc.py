@@ -1,0 +1,191 @@
+"""Render the settings section of ``docs/operations.md`` from :class:`service.settings.Settings`.
+
+The block between ``<!-- settings:begin -->`` and ``<!-- settings:end -->`` is generated: one table per group of
+settings (the ``# ---- group`` comments of ``service/settings.py``), one row per field with its environment variable,
+type, default, accepted range, unit (from the name's suffix) and description. Everything outside the markers is
+hand-written and left as it is.
+
+    .venv/bin/python tools/gen_operations_doc.py           # rewrite the block
+    .venv/bin/python tools/gen_operations_doc.py --check   # exit 1 when docs/operations.md is out of date
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import re
+import sys
+import types
+import typing
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from pydantic import SecretStr  # noqa: E402
+from pydantic.fields import FieldInfo  # noqa: E402
+
+from service.settings import Settings  # noqa: E402
+
+DOC = ROOT / "docs" / "operations.md"
+BEGIN = "<!-- settings:begin -->"
+END = "<!-- settings:end -->"
+UNIT_SUFFIXES = (("_ms", "ms"), ("_s", "s"), ("_bytes", "bytes"), ("_m", "m"))
+_GROUP_RE = re.compile(r"^\s+# ---- (.+?)\s*$")
+_FIELD_RE = re.compile(r"^    (\w+)\s*:")
+
+
+def env_name(field: str) -> str:
+    prefix = str(Settings.model_config.get("env_prefix", ""))
+    return f"{prefix}{field}".upper()
+
+
+def groups() -> list[tuple[str, list[str]]]:
+    """Fields in source order under their ``# ---- group`` comment."""
+    src = inspect.getsource(Settings).splitlines()
+    out: list[tuple[str, list[str]]] = [("settings", [])]
+    seen: set[str] = set()
+    for line in src:
+        g = _GROUP_RE.match(line)
+        if g:
+            out.append((g.group(1), []))
+            continue
+        f = _FIELD_RE.match(line)
+        if f and f.group(1) in Settings.model_fields and f.group(1) not in seen:
+            out[-1][1].append(f.group(1))
+            seen.add(f.group(1))
+    missing = [n for n in Settings.model_fields if n not in seen]
+    if missing:
+        out.append(("other", missing))
+    return [(name, fields) for name, fields in out if fields]
+
+
+def type_text(annotation: Any) -> str:
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin is typing.Literal:
+        return "one of " + ", ".join(f"`{a}`" for a in args)
+    if origin in (typing.Union, types.UnionType):
+        inner = [a for a in args if a is not type(None)]
+        text = " or ".join(type_text(a) for a in inner)
+        return f"{text}, optional" if len(inner) < len(args) else text
+    names = {Path: "path", str: "string", int: "integer", float: "number", bool: "boolean", SecretStr: "secret string"}
+    if annotation in names:
+        return names[annotation]
+    return getattr(annotation, "__name__", str(annotation))
+
+
+def _binary_size(v: int) -> str | None:
+    for unit, size in (("GiB", 1 << 30), ("MiB", 1 << 20), ("KiB", 1 << 10)):
+        if v >= size and v % size == 0:
+            return f"{v // size} {unit}"
+    return None
+
+
+def _bound(name: str, v: Any) -> str:
+    if isinstance(v, int) and name.endswith("_bytes"):
+        return _binary_size(v) or str(v)
+    return f"{v:_}".replace("_", " ") if isinstance(v, int) and abs(v) >= 100_000 else str(v)
+
+
+def default_text(name: str, f: FieldInfo) -> str:
+    v = f.default
+    if v is None:
+        return "unset"
+    if isinstance(v, bool):
+        return f"`{str(v).lower()}`"
+    text = f"`{v}`"
+    size = _binary_size(v) if isinstance(v, int) and name.endswith("_bytes") else None
+    return f"{text} ({size})" if size else text
+
+
+def range_text(name: str, f: FieldInfo) -> str:
+    lo = hi = None
+    lo_open = hi_open = False
+    for m in f.metadata:
+        for attr, is_low, is_open in (("ge", True, False), ("gt", True, True), ("le", False, False), ("lt", False, True)):
+            value = getattr(m, attr, None)
+            if value is None:
+                continue
+            if is_low:
+                lo, lo_open = value, is_open
+            else:
+                hi, hi_open = value, is_open
+    if lo is None and hi is None:
+        return "—"
+    left = "(" if lo_open or lo is None else "["
+    right = ")" if hi_open or hi is None else "]"
+    return f"{left}{'−∞' if lo is None else _bound(name, lo)}, {'∞' if hi is None else _bound(name, hi)}{right}"
+
+
+def unit_text(name: str) -> str:
+    for suffix, unit in UNIT_SUFFIXES:
+        if name.endswith(suffix):
+            return unit
+    return "—"
+
+
+def _cell(text: str) -> str:
+    return " ".join(text.split()).replace("|", "\\|").replace("<", "&lt;").replace(">", "&gt;")
+
+
+def render_settings() -> str:
+    """The generated block, markers included."""
+    lines = [
+        BEGIN,
+        "<!-- Generated by tools/gen_operations_doc.py from service/settings.py: edit the Settings class, then run "
+        "`.venv/bin/python tools/gen_operations_doc.py`. -->",
+        "",
+    ]
+    for group, names in groups():
+        lines += [f"### {group[0].upper()}{group[1:]}", "",
+                  "| variable | type | default | range | unit | what it does |", "|---|---|---|---|---|---|"]
+        for name in names:
+            f = Settings.model_fields[name]
+            lines.append("| " + " | ".join([
+                f"`{env_name(name)}`", type_text(f.annotation), default_text(name, f), range_text(name, f),
+                unit_text(name), _cell(f.description or ""),
+            ]) + " |")
+        lines.append("")
+    lines.append(END)
+    return "\n".join(lines)
+
+
+def update(text: str) -> str:
+    """``text`` with its settings block replaced by the current rendering."""
+    start, end = text.find(BEGIN), text.find(END)
+    if start < 0 or end < start:
+        raise ValueError(f"markers {BEGIN} … {END} not found (in this order)")
+    return text[:start] + render_settings() + text[end + len(END):]
+
+
+def check(path: Path = DOC) -> bool:
+    """Whether ``path``'s settings block is what the Settings class renders now."""
+    text = path.read_text(encoding="utf-8")
+    return update(text) == text
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="exit 1 when the file is out of date; write nothing")
+    ap.add_argument("--path", type=Path, default=DOC, help=f"the document (default {DOC.relative_to(ROOT)})")
+    args = ap.parse_args(argv)
+    if args.check:
+        if check(args.path):
+            return 0
+        print(f"{args.path}: the settings section is out of date; run .venv/bin/python tools/gen_operations_doc.py",
+              file=sys.stderr)
+        return 1
+    text = args.path.read_text(encoding="utf-8")
+    new = update(text)
+    if new != text:
+        args.path.write_text(new, encoding="utf-8")
+        print(f"{args.path}: settings section rewritten")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
