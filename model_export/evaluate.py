@@ -51,6 +51,7 @@ from service.raster import DEFAULT_PRESET
 from service.render import draw_modes, encode_png
 
 if TYPE_CHECKING:
+    from model_export.network import MTPNet
     from service.model import LoadedModel
 
 
@@ -110,7 +111,6 @@ def predict_model(
     import torch
 
     from model_export.network import load_checkpoint
-    from model_export.train import predict
 
     torch.set_num_threads(2)
     model, cfg, _ = load_checkpoint(path)
@@ -119,6 +119,46 @@ def predict_model(
     with torch.no_grad():
         t, p = predict(model, ds, batch=batch, drive_side=drive_side)
     return t.astype(np.float64), p.astype(np.float64)
+
+
+def predict(
+    model: "MTPNet", ds: SampleSet, batch: int = 256, max_samples: int | None = None, drive_side: str | None = "model"
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """Run a torch model over a split → (trajectories (N, M, H, 2) agent m, probabilities (N, M)), in the real world.
+
+    ``drive_side``: the traffic side the model is fed ("model": its ``config.drive_side``); samples
+    from other-side sites go in mirrored and their outputs are mirrored back.
+    """
+    import torch
+
+    was_training = model.training
+    model.eval()
+    side = model.config.drive_side if drive_side == "model" else drive_side
+    mirror = ds.mirror_mask(side)
+    n = len(ds) if max_samples is None else min(len(ds), max_samples)
+    dev = next(model.parameters()).device
+    trajs, probs = [], []
+    with torch.no_grad():
+        for i in range(0, n, batch):
+            idx = np.arange(i, min(i + batch, n))
+            r, s, mask = model_inputs(ds, idx, mirror)
+            t, _, p = model(torch.from_numpy(r).to(dev), torch.from_numpy(s).to(dev))
+            tn = t.cpu().numpy()
+            trajs.append(mirror_agent_xy(tn, mask) if mask is not None else tn)
+            probs.append(p.cpu().numpy())
+    model.train(was_training)
+    m, h = model.config.modes, model.config.horizon_steps
+    if not trajs:
+        return np.zeros((0, m, h, 2), np.float32), np.zeros((0, m), np.float32)
+    return np.concatenate(trajs), np.concatenate(probs)
+
+
+def validation_metrics(model: "MTPNet", ds: SampleSet, batch: int = 256, max_samples: int | None = None) -> dict[str, Any]:
+    """The training loop's validation: :func:`model_export.metrics.summarise` (minADE, minFDE, miss rate,
+    brier-minFDE, top-1) of :func:`predict` on (the first ``max_samples`` of) ``ds``."""
+    traj, probs = predict(model, ds, batch, max_samples)
+    gt = np.asarray(ds.arrays["future"][: traj.shape[0]], dtype=np.float64)
+    return metrics.summarise(traj, gt, probs)
 
 
 def baselines(ds: SampleSet) -> list[Prediction]:

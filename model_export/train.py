@@ -13,11 +13,8 @@ Design points:
   when training stops whichever limit bites. ``--schedule constant --lr 1e-4`` reproduces
   the paper (Adam 1e-4, no schedule). With only ``--epochs`` the run is fully deterministic;
   with a time budget the schedule depends on the machine's speed (the price of fairness).
-  Default: peak 3e-3, 10 epochs (Table 1's recipe). On the real data (M = 5, cpu96, one epoch
-  each, warm-up + cosine over that epoch, two runs side by side) 3e-3 reached val minADE 0.634 m
-  against 0.692 m for 1e-3 (``runs/probe``); on a 64 px proxy (4000 samples, M = 3) 3e-3 had
-  also beaten 1e-3 (0.89 vs 1.65 m after 186 steps) and the paper's constant 1e-4 was far behind
-  (5.4 m after 109 steps where 1e-3 cosine was at 2.7 m).
+  Default: peak 3e-3, 10 epochs (Table 1's recipe; the learning-rate comparison is in
+  ``reports/training.md``).
 * **Data.** The raster memmap (N, S, S, 3) uint8 is fancy-indexed with sorted random indices
   per batch (sorted ⇒ sequential reads); no workers. No augmentation: a left/right mirror
   would put vehicles on the wrong side of the road (drive side is part of the site rules).
@@ -45,7 +42,8 @@ import numpy.typing as npt
 import torch
 from tqdm import tqdm
 
-from model_export import distributed, metrics
+from model_export import distributed
+from model_export.evaluate import validation_metrics
 from model_export.loss import mtp_loss
 from model_export.network import ModelConfig, MTPNet, build_model, count_parameters, load_checkpoint, save_checkpoint
 from model_export.samples import SampleSet, model_inputs
@@ -167,43 +165,6 @@ def get_batch(
     return torch.from_numpy(raster), torch.from_numpy(state), torch.from_numpy(future)
 
 
-@torch.no_grad()
-def predict(
-    model: MTPNet, ds: SampleSet, batch: int = 256, max_samples: int | None = None, drive_side: str | None = "model"
-) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-    """Run the model over a split → (trajectories (N, M, H, 2) agent m, probabilities (N, M)), in the real world.
-
-    ``drive_side``: the traffic side the model is fed ("model": its ``config.drive_side``); samples
-    from other-side sites go in mirrored and their outputs are mirrored back.
-    """
-    was_training = model.training
-    model.eval()
-    side = model.config.drive_side if drive_side == "model" else drive_side
-    mirror = ds.mirror_mask(side)
-    n = len(ds) if max_samples is None else min(len(ds), max_samples)
-    dev = next(model.parameters()).device
-    trajs, probs = [], []
-    for i in range(0, n, batch):
-        idx = np.arange(i, min(i + batch, n))
-        r, s, mask = model_inputs(ds, idx, mirror)
-        t, _, p = model(torch.from_numpy(r).to(dev), torch.from_numpy(s).to(dev))
-        tn = t.cpu().numpy()
-        trajs.append(mirror_agent_xy(tn, mask) if mask is not None else tn)
-        probs.append(p.cpu().numpy())
-    model.train(was_training)
-    m, h = model.config.modes, model.config.horizon_steps
-    if not trajs:
-        return np.zeros((0, m, h, 2), np.float32), np.zeros((0, m), np.float32)
-    return np.concatenate(trajs), np.concatenate(probs)
-
-
-def validation_metrics(model: MTPNet, ds: SampleSet, batch: int = 256, max_samples: int | None = None) -> dict[str, Any]:
-    """Metrics of :func:`model_export.metrics.summarise` (minADE, minFDE, miss rate, brier-minFDE, top-1)."""
-    traj, probs = predict(model, ds, batch, max_samples)
-    gt = np.asarray(ds.arrays["future"][: traj.shape[0]], dtype=np.float64)
-    return metrics.summarise(traj, gt, probs)
-
-
 # -------------------------------------------------------------------------------- schedule
 
 
@@ -273,7 +234,58 @@ def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
         distributed.teardown(ranks)
 
 
+@dataclass
+class _Run:
+    """What a run carries from step to step (and through a checkpoint)."""
+
+    out: Path
+    log: _Log
+    train_ds: SampleSet
+    val_ds: SampleSet
+    model: MTPNet
+    mcfg: ModelConfig
+    opt: torch.optim.Optimizer
+    stepper: Any  # the model, or its DDP wrapper under torchrun
+    steps_per_epoch: int
+    epoch: int = 0
+    step: int = 0
+    elapsed_s: float = 0.0
+    best_val: dict[str, Any] | None = None
+    best_epoch: int = -1
+
+    def progress(self, cfg: TrainConfig) -> float:
+        """max(elapsed / budget, step / total steps): what the schedule is driven by."""
+        p = 0.0
+        if cfg.budget_min is not None:
+            p = max(p, self.elapsed_s / (cfg.budget_min * 60.0))
+        if cfg.epochs is not None:
+            p = max(p, self.step / (cfg.epochs * self.steps_per_epoch))
+        return p
+
+    def out_of_budget(self, cfg: TrainConfig) -> bool:
+        return ((cfg.budget_min is not None and self.elapsed_s >= cfg.budget_min * 60.0)
+                or (cfg.epochs is not None and self.epoch >= cfg.epochs))
+
+
 def _train(cfg: TrainConfig, resume: bool, ranks: distributed.Ranks) -> dict[str, Any]:
+    """The run as named steps: open (data, model, optimizer, or a resumed checkpoint), then epochs of training,
+    validation and checkpoint until the budget or the epochs run out, then the summary."""
+    run = _open(cfg, resume, ranks)
+    if run.out_of_budget(cfg):
+        run.log.write({"event": "end", "reason": "nothing to do: budget/epochs already spent", "epoch": run.epoch})
+        return {"epochs": run.epoch, "steps": run.step, "elapsed_s": run.elapsed_s, "best_val": run.best_val,
+                "out": str(run.out)}
+    stop_reason = ""
+    while not run.out_of_budget(cfg):
+        stats, stop_reason = _train_epoch(run, cfg, ranks)
+        _validate_and_checkpoint(run, cfg, ranks, stats)
+        if stop_reason:
+            break
+    return _finish(run, ranks, stop_reason)
+
+
+def _open(cfg: TrainConfig, resume: bool, ranks: distributed.Ranks) -> _Run:
+    """Load the splits; build the model and optimizer, or restore them (and the progress) from ``last.pt``."""
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     log = _Log(out / "log.jsonl", enabled=ranks.main)
@@ -283,13 +295,10 @@ def _train(cfg: TrainConfig, resume: bool, ranks: distributed.Ranks) -> dict[str
         raise ValueError(f"raster_preset {cfg.raster_preset!r} but {cfg.data} holds {train_ds.spec.name!r}")
     if len(train_ds) < 2:
         raise ValueError(f"{cfg.data}: training split has {len(train_ds)} samples, need >= 2")
-
-    epoch, step, elapsed_s = 0, 0, 0.0
-    best_val: dict[str, Any] | None = None
-    best_epoch = -1
     last = out / "last.pt"
     if not resume and last.exists():
         raise ValueError(f"{last} exists: pass --resume to continue it, or choose a new --out")
+    extra: dict[str, Any] = {}
     if resume:
         if not last.is_file():
             raise ValueError(f"--resume: {last} does not exist")
@@ -298,8 +307,6 @@ def _train(cfg: TrainConfig, resume: bool, ranks: distributed.Ranks) -> dict[str
         for k in ("modes", "width_mult", "hidden", "batch", "seed", "alpha", "angle_threshold_deg", "drive_side"):
             if getattr(old, k) != getattr(cfg, k):
                 raise ValueError(f"--resume: {k} = {getattr(cfg, k)!r} differs from the checkpoint's {getattr(old, k)!r}")
-        epoch, step, elapsed_s = int(extra["epoch"]), int(extra["step"]), float(extra["elapsed_s"])
-        best_val, best_epoch = extra.get("best_val"), int(extra.get("best_epoch", -1))
         torch.set_rng_state(extra["torch_rng"])
     else:
         torch.manual_seed(cfg.seed)
@@ -312,159 +319,151 @@ def _train(cfg: TrainConfig, resume: bool, ranks: distributed.Ranks) -> dict[str
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     if resume:
         opt.load_state_dict(extra["optimizer"])
-
-    mirror = train_ds.mirror_mask(cfg.drive_side)
     steps_per_epoch = max(1, len(train_ds) // cfg.batch) if len(train_ds) >= cfg.batch else 1
-    total_steps = None if cfg.epochs is None else cfg.epochs * steps_per_epoch
+    run = _Run(out, log, train_ds, val_ds, model, mcfg, opt, stepper, steps_per_epoch)
+    if resume:
+        run.epoch, run.step, run.elapsed_s = int(extra["epoch"]), int(extra["step"]), float(extra["elapsed_s"])
+        run.best_val, run.best_epoch = extra.get("best_val"), int(extra.get("best_epoch", -1))
+    log.write({
+        "event": "resume" if resume else "start",
+        "time": time.time(),
+        "train_config": asdict(cfg),
+        "model_config": mcfg.to_dict(),
+        "raster_spec": train_ds.spec.model_dump(mode="json"),
+        "data_hash": _data_hash(train_ds),
+        "n_train": len(train_ds),
+        "n_val": len(val_ds),
+        "parameters": count_parameters(model),
+        "steps_per_epoch": steps_per_epoch,
+        "ranks": ranks.world,
+        "device": str(ranks.device),
+        "epoch": run.epoch,
+        "step": run.step,
+        "elapsed_s": run.elapsed_s,
+    })
+    return run
+
+
+def _train_epoch(run: _Run, cfg: TrainConfig, ranks: distributed.Ranks) -> tuple[dict[str, Any], str]:
+    """One pass over the training split (or until the budget or the step limit stops it) → (stats, stop reason)."""
+    rng = np.random.default_rng([cfg.seed, run.epoch])
+    mirror = run.train_ds.mirror_mask(cfg.drive_side)
+    total_steps = None if cfg.epochs is None else cfg.epochs * run.steps_per_epoch
     budget_s = None if cfg.budget_min is None else cfg.budget_min * 60.0
+    t_epoch = time.perf_counter()
+    sums = {"loss": 0.0, "class_loss": 0.0, "regression_loss": 0.0}
+    n_batches, n_samples = 0, 0
+    partial, stop_reason = False, ""
+    bar = tqdm(batch_indices(len(run.train_ds), cfg.batch, rng), total=run.steps_per_epoch, desc=f"epoch {run.epoch}",
+               disable=not cfg.progress, leave=False, file=sys.stderr)
+    for idx in bar:
+        t0 = time.perf_counter()
+        lr = lr_at(run.progress(cfg), cfg)
+        for g in run.opt.param_groups:
+            g["lr"] = lr
+        mine = idx[ranks.rank :: ranks.world]  # this rank's slice of the global batch
+        raster, state, future = (t.to(ranks.device) for t in get_batch(run.train_ds, mine, mirror))
+        traj, logits, _ = run.stepper(raster, state)
+        res = mtp_loss(traj, logits, future, cfg.alpha, cfg.angle_threshold_deg, cfg.stationary_m)
+        run.opt.zero_grad(set_to_none=True)
+        res.loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(run.model.parameters(), cfg.grad_clip)
+        run.opt.step()
+        run.step += 1
+        n_batches += 1
+        n_samples += len(idx)  # the global batch: every rank trains on its slice of it
+        sums["loss"] += res.loss.item()
+        sums["class_loss"] += res.class_loss.item()
+        sums["regression_loss"] += res.regression_loss.item()
+        run.elapsed_s += time.perf_counter() - t0
+        bar.set_postfix(loss=f"{res.loss.item():.3f}", ade=f"{res.regression_loss.item():.2f}", lr=f"{lr:.1e}")
+        if budget_s is not None and distributed.any_rank(run.elapsed_s >= budget_s, ranks):
+            partial = n_batches < run.steps_per_epoch
+            stop_reason = "budget"
+            break
+        if total_steps is not None and run.step >= total_steps:
+            stop_reason = "epochs"
+            break
+    bar.close()
+    train_s = time.perf_counter() - t_epoch
+    stats = {"partial": partial, "train_s": train_s, "samples_per_s": n_samples / max(train_s, 1e-9),
+             **{f"train_{k}": v / max(n_batches, 1) for k, v in sums.items()}}
+    return stats, stop_reason
 
-    def progress() -> float:
-        p = 0.0
-        if budget_s is not None:
-            p = max(p, elapsed_s / budget_s)
-        if total_steps is not None:
-            p = max(p, step / total_steps)
-        return p
 
-    def out_of_budget() -> bool:
-        return (budget_s is not None and elapsed_s >= budget_s) or (cfg.epochs is not None and epoch >= cfg.epochs)
-
-    log.write(
-        {
-            "event": "resume" if resume else "start",
-            "time": time.time(),
-            "train_config": asdict(cfg),
-            "model_config": mcfg.to_dict(),
-            "raster_spec": train_ds.spec.model_dump(mode="json"),
-            "data_hash": _data_hash(train_ds),
-            "n_train": len(train_ds),
-            "n_val": len(val_ds),
-            "parameters": count_parameters(model),
-            "steps_per_epoch": steps_per_epoch,
-            "ranks": ranks.world,
-            "device": str(ranks.device),
-            "epoch": epoch,
-            "step": step,
-            "elapsed_s": elapsed_s,
-        }
-    )
-    if out_of_budget():
-        log.write({"event": "end", "reason": "nothing to do: budget/epochs already spent", "epoch": epoch})
-        return {"epochs": epoch, "steps": step, "elapsed_s": elapsed_s, "best_val": best_val, "out": str(out)}
-
-    stop_reason = ""
-    while not out_of_budget():
-        rng = np.random.default_rng([cfg.seed, epoch])
-        t_epoch = time.perf_counter()
-        sums = {"loss": 0.0, "class_loss": 0.0, "regression_loss": 0.0}
-        n_batches, n_samples = 0, 0
-        partial = False
-        bar = tqdm(
-            batch_indices(len(train_ds), cfg.batch, rng),
-            total=steps_per_epoch,
-            desc=f"epoch {epoch}",
-            disable=not cfg.progress,
-            leave=False,
+def _validate_and_checkpoint(run: _Run, cfg: TrainConfig, ranks: distributed.Ranks, stats: dict[str, Any]) -> None:
+    """Validate (rank 0), count the epoch, log it, write ``last.pt`` (and ``best.pt`` when validation improved)."""
+    t_val = time.perf_counter()
+    val = (validation_metrics(run.model, run.val_ds, cfg.val_batch, cfg.max_val_samples)
+           if len(run.val_ds) and ranks.main else {})
+    val_s = time.perf_counter() - t_val
+    run.elapsed_s += val_s
+    run.epoch += 1
+    improved = bool(val) and (run.best_val is None or val["min_ade"] < run.best_val["min_ade"])
+    if improved:
+        run.best_val, run.best_epoch = val, run.epoch
+    record = {
+        "event": "epoch",
+        "epoch": run.epoch,
+        "partial": stats["partial"],
+        "step": run.step,
+        "lr": lr_at(run.progress(cfg), cfg),
+        "elapsed_s": run.elapsed_s,
+        "train_s": stats["train_s"],
+        "val_s": val_s,
+        "samples_per_s": stats["samples_per_s"],
+        **{k: v for k, v in stats.items() if k.startswith("train_") and k != "train_s"},
+        **{f"val_{k}": v for k, v in val.items()},
+        "best_epoch": run.best_epoch,
+    }
+    run.log.write(record)
+    extra = {
+        "train_config": asdict(cfg),
+        "optimizer": run.opt.state_dict(),
+        "epoch": run.epoch,
+        "step": run.step,
+        "elapsed_s": run.elapsed_s,
+        "val": val,
+        "best_val": run.best_val,
+        "best_epoch": run.best_epoch,
+        "raster_spec": run.train_ds.spec.model_dump(mode="json"),
+        "data_hash": _data_hash(run.train_ds),
+        "torch_rng": torch.get_rng_state(),
+    }
+    if ranks.main:
+        save_checkpoint(run.out / "last.pt", run.model, **extra)
+        if improved or not (run.out / "best.pt").exists():
+            save_checkpoint(run.out / "best.pt", run.model, **extra)
+    distributed.barrier(ranks)
+    if cfg.progress and ranks.main:
+        print(
+            f"epoch {run.epoch}{' (partial)' if stats['partial'] else ''}: loss {record['train_loss']:.3f} "
+            f"val minADE {val.get('min_ade', float('nan')):.3f} minFDE {val.get('min_fde', float('nan')):.3f} "
+            f"miss {val.get('miss_rate', float('nan')):.3f} [{record['samples_per_s']:.0f} samples/s, "
+            f"{run.elapsed_s / 60:.1f} min]",
             file=sys.stderr,
         )
-        for idx in bar:
-            t0 = time.perf_counter()
-            lr = lr_at(progress(), cfg)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            mine = idx[ranks.rank :: ranks.world]  # this rank's slice of the global batch
-            raster, state, future = (t.to(ranks.device) for t in get_batch(train_ds, mine, mirror))
-            traj, logits, _ = stepper(raster, state)
-            res = mtp_loss(traj, logits, future, cfg.alpha, cfg.angle_threshold_deg, cfg.stationary_m)
-            opt.zero_grad(set_to_none=True)
-            res.loss.backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            step += 1
-            n_batches += 1
-            n_samples += len(idx)  # the global batch: every rank trains on its slice of it
-            sums["loss"] += res.loss.item()
-            sums["class_loss"] += res.class_loss.item()
-            sums["regression_loss"] += res.regression_loss.item()
-            elapsed_s += time.perf_counter() - t0
-            bar.set_postfix(loss=f"{res.loss.item():.3f}", ade=f"{res.regression_loss.item():.2f}", lr=f"{lr:.1e}")
-            if budget_s is not None and distributed.any_rank(elapsed_s >= budget_s, ranks):
-                partial = n_batches < steps_per_epoch
-                stop_reason = "budget"
-                break
-            if total_steps is not None and step >= total_steps:
-                stop_reason = "epochs"
-                break
-        bar.close()
-        train_s = time.perf_counter() - t_epoch
-        t_val = time.perf_counter()
-        val = validation_metrics(model, val_ds, cfg.val_batch, cfg.max_val_samples) if len(val_ds) and ranks.main else {}
-        val_s = time.perf_counter() - t_val
-        elapsed_s += val_s
-        epoch += 1
-        improved = bool(val) and (best_val is None or val["min_ade"] < best_val["min_ade"])
-        if improved:
-            best_val, best_epoch = val, epoch
-        record = {
-            "event": "epoch",
-            "epoch": epoch,
-            "partial": partial,
-            "step": step,
-            "lr": lr_at(progress(), cfg),
-            "elapsed_s": elapsed_s,
-            "train_s": train_s,
-            "val_s": val_s,
-            "samples_per_s": n_samples / max(train_s, 1e-9),
-            **{f"train_{k}": v / max(n_batches, 1) for k, v in sums.items()},
-            **{f"val_{k}": v for k, v in val.items()},
-            "best_epoch": best_epoch,
-        }
-        log.write(record)
-        extra = {
-            "train_config": asdict(cfg),
-            "optimizer": opt.state_dict(),
-            "epoch": epoch,
-            "step": step,
-            "elapsed_s": elapsed_s,
-            "val": val,
-            "best_val": best_val,
-            "best_epoch": best_epoch,
-            "raster_spec": train_ds.spec.model_dump(mode="json"),
-            "data_hash": _data_hash(train_ds),
-            "torch_rng": torch.get_rng_state(),
-        }
-        if ranks.main:
-            save_checkpoint(last, model, **extra)
-            if improved or not (out / "best.pt").exists():
-                save_checkpoint(out / "best.pt", model, **extra)
-        distributed.barrier(ranks)
-        if cfg.progress and ranks.main:
-            print(
-                f"epoch {epoch}{' (partial)' if partial else ''}: loss {record['train_loss']:.3f} "
-                f"val minADE {val.get('min_ade', float('nan')):.3f} minFDE {val.get('min_fde', float('nan')):.3f} "
-                f"miss {val.get('miss_rate', float('nan')):.3f} [{record['samples_per_s']:.0f} samples/s, "
-                f"{elapsed_s / 60:.1f} min]",
-                file=sys.stderr,
-            )
-        if stop_reason:
-            break
+
+
+def _finish(run: _Run, ranks: distributed.Ranks, stop_reason: str) -> dict[str, Any]:
+    """The summary; under torchrun the ranks' weight digests must agree."""
     summary = {
-        "epochs": epoch,
-        "steps": step,
-        "elapsed_s": elapsed_s,
-        "best_val": best_val,
-        "best_epoch": best_epoch,
+        "epochs": run.epoch,
+        "steps": run.step,
+        "elapsed_s": run.elapsed_s,
+        "best_val": run.best_val,
+        "best_epoch": run.best_epoch,
         "stop_reason": stop_reason or "epochs",
-        "out": str(out),
+        "out": str(run.out),
     }
     if ranks.distributed:
-        digest = distributed.digests(model, ranks)
+        digest = distributed.digests(run.model, ranks)
         summary.update(ranks=ranks.world, ranks_identical=len(set(digest)) == 1, weights_sha256=digest[0])
         if not summary["ranks_identical"]:
-            log.write({"event": "end", **summary})
+            run.log.write({"event": "end", **summary})
             raise RuntimeError(f"DDP replicas diverged: weight digests {digest}")
-    log.write({"event": "end", **summary})
+    run.log.write({"event": "end", **summary})
     return summary
 
 

@@ -238,9 +238,10 @@ def test_sample_set_drive_sides(tmp_path: Path) -> None:
 def test_training_for_one_drive_side(tmp_path: Path) -> None:
     import torch
 
+    from model_export.evaluate import predict
     from model_export.network import load_checkpoint
     from model_export.samples import SampleSet
-    from model_export.train import TrainConfig, get_batch, predict, train
+    from model_export.train import TrainConfig, get_batch, train
 
     folder = _two_side_samples(tmp_path)
     ds = SampleSet.load(folder, "train")
