@@ -29,7 +29,6 @@ import json
 import logging
 import math
 import pickle
-import re
 import subprocess
 import sys
 import threading
@@ -39,24 +38,26 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from operator import itemgetter
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 import shapely
+from pydantic import BaseModel, ValidationError
 from shapely.geometry import MultiPolygon, Polygon, box
 from shapely.geometry.base import BaseGeometry
 from shapely.strtree import STRtree
 from shapely.validation import explain_validity
 
 from service.geometry import DriveSide, SiteProjection
+from service.mapfile import FeatureEnvelope, MapEnvelope
 
 log = logging.getLogger(__name__)
+_M = TypeVar("_M", bound=BaseModel)
 
 DEFAULT_BITMAP_PIXEL_SIZE_M = 0.5
 TILE_SIZE_M = 50.0
-SITE_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
 @dataclass(frozen=True)
@@ -288,6 +289,31 @@ def _err(source: str, where: str, problem: str) -> MapError:
     return MapError(f"{source}: {where}: {problem}")
 
 
+def _envelope(model: type[_M], doc: Any, source: str, where: str | None) -> _M:
+    """``doc`` validated by one of :mod:`service.mapfile`'s models; the first problem as a :class:`MapError` naming
+    its JSON path and the bad value."""
+    try:
+        return model.model_validate(doc)
+    except ValidationError as exc:
+        e = exc.errors(include_url=False)[0]
+        path = ".".join(str(p) for p in e["loc"]) or "document"
+        value = e.get("input")
+        msg = _ENVELOPE_MESSAGES.get((path, e["type"]))
+        if msg is None:
+            shown = "" if isinstance(value, (dict, list)) or e["type"] == "missing" else f", got {value!r}"
+            msg = f"{e['msg']}{shown}"
+        raise _err(source, f"{where}.{path}" if where else path, msg.format(value=value)) from None
+
+
+#: Where the validator's own words would not tell a map author what the contract wants.
+_ENVELOPE_MESSAGES = {
+    ("site", "missing"): "the foreign member 'site' {{id, name, origin, drive_side}} is missing",
+    ("site.origin", "missing"): "must be {{'lon': …, 'lat': …}} (the site frame's origin, degrees), missing",
+    ("site.id", "string_pattern_mismatch"): "{value!r} is not a site id (letters, digits, '_', '.', '-'; ≤ 64)",
+    ("site.id", "string_type"): "{value!r} is not a site id (letters, digits, '_', '.', '-'; ≤ 64)",
+}
+
+
 def _check_position(source: str, where: str, pos: Any) -> tuple[float, float]:
     if not isinstance(pos, (list, tuple)) or len(pos) < 2:
         raise _err(source, where, f"position {pos!r} is not [lon, lat]")
@@ -376,27 +402,16 @@ def _feature_geometry(
     repairs: list[MapRepair],
 ) -> tuple[str, BaseGeometry]:
     where = f"features[{index}]"
-    if not isinstance(feat, dict) or feat.get("type") != "Feature":
-        raise _err(source, where, f"type must be 'Feature', got {feat.get('type') if isinstance(feat, dict) else feat!r}")
-    props = feat.get("properties") or {}
-    cls = props.get("class") if isinstance(props, dict) else None
-    if cls not in ("drivable", "non_drivable"):
-        raise _err(source, where, f"properties.class {cls!r} is not 'drivable' or 'non_drivable'")
-    geom = feat.get("geometry")
-    if not isinstance(geom, dict):
-        raise _err(source, where, "geometry is missing")
-    gtype = geom.get("type")
-    coords = geom.get("coordinates")
+    env = _envelope(FeatureEnvelope, feat, source, where)
+    cls = env.properties.class_
+    gtype = env.geometry.type
+    coords = env.geometry.coordinates
     if gtype == "Polygon":
         shape: BaseGeometry = _polygon_from_coords(source, f"{where}.geometry", coords, proj)
-    elif gtype == "MultiPolygon":
-        if not isinstance(coords, list) or not coords:
-            raise _err(source, f"{where}.geometry", "MultiPolygon needs a non-empty list of polygons")
+    else:
         shape = MultiPolygon(
             [_polygon_from_coords(source, f"{where}.geometry.coordinates[{i}]", c, proj) for i, c in enumerate(coords)]
         )
-    else:
-        raise _err(source, f"{where}.geometry", f"type {gtype!r} is not Polygon or MultiPolygon")
     if not shapely.is_valid(shape):  # the function releases the GIL; the property (a scalar fast path) does not
         why = explain_validity(shape)
         if not repair:
@@ -430,27 +445,12 @@ def parse_site_map(
     """Validate a parsed GeoJSON document and build the :class:`SiteMap`. Raises :class:`MapError`."""
     if not isinstance(doc, dict):
         raise _err(source, "document", f"top level must be a JSON object, got {type(doc).__name__}")
-    if doc.get("type") != "FeatureCollection":
-        raise _err(source, "type", f"must be 'FeatureCollection', got {doc.get('type')!r}")
-    site = doc.get("site")
-    if not isinstance(site, dict):
-        raise _err(source, "site", "the foreign member 'site' {id, name, origin, drive_side} is missing")
-    site_id = site.get("id")
-    if not isinstance(site_id, str) or not SITE_ID_RE.match(site_id):
-        raise _err(source, "site.id", f"{site_id!r} is not a site id (letters, digits, '_', '.', '-'; ≤ 64)")
-    origin = site.get("origin")
-    if not isinstance(origin, dict) or "lon" not in origin or "lat" not in origin:
-        raise _err(source, "site.origin", f"must be {{'lon': …, 'lat': …}}, got {origin!r}")
-    lon0, lat0 = _check_position(source, "site.origin", [origin.get("lon"), origin.get("lat")])
-    drive_side = site.get("drive_side", "right")
-    if drive_side not in ("right", "left"):
-        raise _err(source, "site.drive_side", f"{drive_side!r} is not 'right' or 'left'")
-    name = site.get("name", site_id)
-    if not isinstance(name, str):
-        raise _err(source, "site.name", f"{name!r} is not a string")
-    features = doc.get("features")
-    if not isinstance(features, list):
-        raise _err(source, "features", "must be a list")
+    env = _envelope(MapEnvelope, doc, source, None)
+    site_id = env.site.id
+    lon0, lat0 = env.site.origin.lon, env.site.origin.lat
+    drive_side = env.site.drive_side
+    name = env.site.name if env.site.name is not None else site_id
+    features = env.features
     proj = SiteProjection(lon0, lat0)
     warnings: list[str] = []
     repairs: list[MapRepair] = []

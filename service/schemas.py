@@ -15,12 +15,12 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.history import MAX_SPEED_MPS
-from service.maps import SITE_ID_RE
+from service.mapfile import SiteMapFile
 from service.model import ModelMetadata
 from service.raster import DEFAULT_VEHICLE_SIZE_M
 
@@ -293,65 +293,7 @@ class ModelDescription(ModelMetadata):
     runtime: RuntimeInfo
 
 
-# ----------------------------------------------------------------------------- map file (docs/design.md §Map contract)
-
-Position = Annotated[list[float], Field(min_length=2, max_length=3, description="[lon, lat] degrees (an altitude is ignored).")]
-LinearRing = Annotated[list[Position], Field(min_length=4, description="Closed ring: first position == last.")]
-
-
-class PolygonGeometry(BaseModel):
-    type: Literal["Polygon"]
-    coordinates: list[LinearRing] = Field(min_length=1, description="Exterior ring, then holes.")
-
-
-class MultiPolygonGeometry(BaseModel):
-    type: Literal["MultiPolygon"]
-    coordinates: list[Annotated[list[LinearRing], Field(min_length=1)]] = Field(min_length=1)
-
-
-class FeatureProperties(BaseModel):
-    model_config = ConfigDict(extra="allow", populate_by_name=True)
-
-    class_: Literal["drivable", "non_drivable"] = Field(
-        alias="class", description="Drivable ground = union of 'drivable' minus union of 'non_drivable' (berms, islands, stockpiles)."
-    )
-    name: str | None = None
-
-
-class MapFeature(BaseModel):
-    model_config = ConfigDict(extra="allow")
-
-    type: Literal["Feature"]
-    properties: FeatureProperties
-    geometry: PolygonGeometry | MultiPolygonGeometry = Field(discriminator="type")
-
-
-class MapOrigin(BaseModel):
-    lon: float = Field(ge=-180.0, le=180.0, description="Origin of the site frame, longitude degrees.")
-    lat: float = Field(ge=-90.0, le=90.0, description="Origin of the site frame, latitude degrees.")
-
-
-class MapSite(BaseModel):
-    id: str = Field(pattern=SITE_ID_RE.pattern, description="Site id (letters, digits, '_', '.', '-'; at most 64).")
-    name: str | None = Field(default=None, description="Display name (defaults to the id).")
-    origin: MapOrigin
-    drive_side: Literal["right", "left"] = "right"
-    style: Literal["road", "pad"] | None = Field(
-        default=None, description="Optional, informational: how a generated site was drawn ('road': road-dominated; "
-        "'pad': shaped by large loading and dump areas). The service ignores it; dataset splits are stratified by it.")
-
-
-class SiteMapFile(BaseModel):
-    """``maps/<site_id>.geojson``: a GeoJSON FeatureCollection (RFC 7946, lon/lat) with the foreign member ``site``.
-
-    Loading still goes through :func:`service.maps.load_site_map`, which also checks rings, validity and areas.
-    """
-
-    model_config = ConfigDict(extra="allow")
-
-    type: Literal["FeatureCollection"]
-    site: MapSite
-    features: list[MapFeature] = Field(min_length=1)
+# ----------------------------------------------------------------------------- map file: service/mapfile.py
 
 
 # ----------------------------------------------------------------------------- schema files

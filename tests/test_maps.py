@@ -60,7 +60,7 @@ def test_bitmap_matches_geometry() -> None:
 def test_site_must_be_feature_collection() -> None:
     doc = map_doc([ROAD])
     doc["type"] = "Feature"
-    with pytest.raises(MapError, match=r"f.geojson: type: must be 'FeatureCollection'"):
+    with pytest.raises(MapError, match=r"f.geojson: type: Input should be 'FeatureCollection', got 'Feature'"):
         parse_site_map(doc, "f.geojson")
 
 
@@ -69,13 +69,13 @@ def test_site_must_be_feature_collection() -> None:
     [
         (lambda d: d.pop("site"), r"site: the foreign member 'site'"),
         (lambda d: d["site"].pop("origin"), r"site.origin: must be"),
-        (lambda d: d["site"].__setitem__("origin", {"lon": 190.0, "lat": 0.0}), r"site.origin: longitude 190.0"),
-        (lambda d: d["site"].__setitem__("drive_side", "middle"), r"site.drive_side: 'middle'"),
+        (lambda d: d["site"].__setitem__("origin", {"lon": 190.0, "lat": 0.0}), r"site.origin.lon: Input should be less than or equal to 180, got 190.0"),
+        (lambda d: d["site"].__setitem__("drive_side", "middle"), r"site.drive_side: Input should be 'right' or 'left', got 'middle'"),
         (lambda d: d["site"].__setitem__("id", "../etc"), r"site.id: '../etc' is not a site id"),
-        (lambda d: d["features"][0]["properties"].__setitem__("class", "road"), r"features\[0\]: properties.class 'road'"),
+        (lambda d: d["features"][0]["properties"].__setitem__("class", "road"), r"features\[0\].properties.class: Input should be 'drivable' or 'non_drivable', got 'road'"),
         (
             lambda d: d["features"][0].__setitem__("geometry", {"type": "LineString", "coordinates": [[0, 0], [1, 1]]}),
-            r"features\[0\].geometry: type 'LineString' is not Polygon or MultiPolygon",
+            r"features\[0\].geometry.type: Input should be 'Polygon' or 'MultiPolygon', got 'LineString'",
         ),
         (
             lambda d: d["features"][0]["geometry"]["coordinates"][0][1].__setitem__(1, 91.0),

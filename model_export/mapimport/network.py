@@ -49,7 +49,8 @@ from shapely.geometry.base import BaseGeometry
 
 from model_export.mapimport.common import map_document, write_and_validate
 from service.geometry import SiteProjection
-from service.maps import SITE_ID_RE, iter_polygons
+from service.mapfile import SITE_ID_RE
+from service.maps import iter_polygons
 
 DEFAULT_SIMPLIFY_M = 0.05
 
