@@ -19,7 +19,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from model_export.baselines import constant_velocity, ekf_ctra  # noqa: E402
+from model_export.evaluation.baselines import constant_velocity, ekf_ctra  # noqa: E402
 from service import response  # noqa: E402
 from service.decode import decode  # noqa: E402
 from service.maps import load_site_map  # noqa: E402

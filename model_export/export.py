@@ -33,10 +33,10 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from model_export import metrics
-from model_export.evaluate import onnx_predict
-from model_export.network import INPUT_NAMES, OUTPUT_NAMES, MTPNet, load_checkpoint
-from model_export.samples import SampleSet
+from model_export.data.samples import SampleSet
+from model_export.evaluation import metrics
+from model_export.evaluation.evaluate import onnx_predict
+from model_export.training.network import INPUT_NAMES, OUTPUT_NAMES, MTPNet, load_checkpoint
 from service.model import LoadedModel, ModelMetadata, attach_metadata, load_model
 from service.raster import RasterSpec
 
@@ -44,7 +44,7 @@ PARITY_TOL_M = 1e-4
 
 
 def evaluation_summary(ev: dict[str, Any]) -> dict[str, Any]:
-    """The part of ``python -m model_export.evaluate``'s result that travels in the model file: Table 1 rows per
+    """The part of ``python -m model_export.evaluation.evaluate``'s result that travels in the model file: Table 1 rows per
     set (test sites, real-geometry set), the target checks and the fleet-feed ratios."""
     keep = ("method", "modes", "samples", "minADE", "minFDE", "miss_rate", "over_ekf_minADE", "waymo_miss_rate_6s",
             "soft_mAP_6s", "brier_minFDE", "ece", "junction_coverage")

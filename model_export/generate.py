@@ -7,7 +7,7 @@ Writes, under ``--out DIR``:
 * ``DIR/tracks.parquet`` (``.csv`` with ``--csv`` or without pyarrow) — the tracks format,
   10 Hz, GNSS-like noise — exactly what a mine's own logs would look like;
 * ``DIR/samples/<preset>/`` — samples cut from those tracks *read back through the public
-  reader*, split by site, rasters pre-rendered (see :mod:`model_export.dataset`);
+  reader*, split by site, rasters pre-rendered (see :mod:`model_export.data.dataset`);
 * ``DIR/manifest.json`` — counts per split, per vehicle class, per manoeuvre, content hash;
 * ``DIR/report/`` — the generator's report (:mod:`model_export.world.report`) unless ``--no-report``.
 
@@ -26,13 +26,13 @@ from typing import Any
 
 import numpy as np
 
-from model_export.dataset import ExtractConfig, build_samples, content_hash
-from model_export.feeds import FeedMix
+from model_export.data.dataset import ExtractConfig, build_samples, content_hash
+from model_export.data.feeds import FeedMix
 from service.raster import DEFAULT_PRESET
 
 DEFAULT_SITES = 300
 DEFAULT_DURATION_S = 40.0
-DEFAULT_DEGRADED_SHARE = 0.3  # the share of histories degraded as fleet feeds send them (model_export/feeds.py)
+DEFAULT_DEGRADED_SHARE = 0.3  # the share of histories degraded as fleet feeds send them (model_export/data/feeds.py)
 GENERATOR_VERSION = "3"  # 3: sub-pixel rasters (cpu96v2), windowed derivatives, 30 % degraded feeds
 
 
@@ -180,7 +180,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--reference-map", type=Path, action="append", default=[],
                     help="a real map (the map contract) to compare the generated geometry with in the report")
     ap.add_argument("--degraded-share", type=float, default=DEFAULT_DEGRADED_SHARE,
-                    help="share of sample histories degraded as a fleet feed sends them (model_export/feeds.py)")
+                    help="share of sample histories degraded as a fleet feed sends them (model_export/data/feeds.py)")
     ap.add_argument("--small", action="store_true", help="tiny dataset for tests: 3 small sites, 60 s, 4 vehicles")
     args = ap.parse_args(argv)
     kw: dict[str, Any] = {}

@@ -1,6 +1,6 @@
 """Decode, after inference: the model's agent-frame outputs → site-frame paths and probabilities, filtered.
 
-Shared by serving (:mod:`service.predictor`) and offline evaluation (:mod:`model_export.evaluate`), so the
+Shared by serving (:mod:`service.predictor`) and offline evaluation (:mod:`model_export.evaluation.evaluate`), so the
 vehicle-footprint rule and the normalisation exist once.
 
 1. Outputs must be finite (a model that produced NaN is a server fault, not a client's).

@@ -15,7 +15,7 @@ the agent's own heading (agent frame y → −y) before the model, and its outpu
 * trajectories (agent frame, +y left): y changes sign.
 
 The site-frame history, the drivable filter and everything the client sees stay in the real,
-unmirrored world. Training (``model_export.train``), evaluation and the service all go through
+unmirrored world. Training (``model_export.training.train``), evaluation and the service all go through
 these functions; a model with ``drive_side`` None gets its inputs as they are.
 """
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from model_export.baselines import EKFParams, constant_velocity, ctra_step, ekf_ctra, ekf_filter
+from model_export.evaluation.baselines import EKFParams, constant_velocity, ctra_step, ekf_ctra, ekf_filter
 from service.geometry import agent_to_site
 
 H, STEP = 12, 0.5

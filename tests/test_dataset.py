@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from shapely.geometry import box
 
-from model_export.dataset import build_samples, classify_manoeuvre, extract_samples, split_sites
-from model_export.samples import MANOEUVRES, SampleSet
+from model_export.data.dataset import build_samples, classify_manoeuvre, extract_samples, split_sites
+from model_export.data.samples import MANOEUVRES, SampleSet
 from service.history import resample
 from service.maps import load_site_map
 from service.raster import get_preset, rasterize

@@ -207,7 +207,7 @@ def _two_side_samples(tmp_path: Path, with_meta: bool = True) -> Path:
 
 
 def test_sample_set_drive_sides(tmp_path: Path) -> None:
-    from model_export.samples import SampleSet, model_inputs
+    from model_export.data.samples import SampleSet, model_inputs
 
     folder = _two_side_samples(tmp_path)
     ds = SampleSet.load(folder, "train")
@@ -238,10 +238,10 @@ def test_sample_set_drive_sides(tmp_path: Path) -> None:
 def test_training_for_one_drive_side(tmp_path: Path) -> None:
     import torch
 
-    from model_export.evaluate import predict
-    from model_export.network import load_checkpoint
-    from model_export.samples import SampleSet
-    from model_export.train import TrainConfig, get_batch, train
+    from model_export.data.samples import SampleSet
+    from model_export.evaluation.evaluate import predict
+    from model_export.training.network import load_checkpoint
+    from model_export.training.train import TrainConfig, get_batch, train
 
     folder = _two_side_samples(tmp_path)
     ds = SampleSet.load(folder, "train")
@@ -276,7 +276,8 @@ def test_training_for_one_drive_side(tmp_path: Path) -> None:
         train(TrainConfig(**{**cfg.__dict__, "drive_side": None}), resume=True)
 
     # export: the metadata carries the drive side, and the report's minADE is the service's (canonicalised) one
-    from model_export import export, metrics
+    from model_export import export
+    from model_export.evaluation import metrics
     from service.model import load_model
 
     onnx_path, report = tmp_path / "m.onnx", tmp_path / "export.json"

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from shapely.geometry import box
 
-from model_export.dataset import ExtractConfig, build_samples
-from model_export.evaluate import evaluate
-from model_export.feedclass import FEED_CLASSES, feed_class_sets
-from model_export.feeds import FeedMix
-from model_export.network import ModelConfig, build_model, save_checkpoint
-from model_export.places import PLACES, classify_places, junction_coverage, site_nodes
-from model_export.samples import SampleSet
+from model_export.data.dataset import ExtractConfig, build_samples
+from model_export.data.feedclass import FEED_CLASSES, feed_class_sets
+from model_export.data.feeds import FeedMix
+from model_export.data.samples import SampleSet
+from model_export.evaluation.evaluate import evaluate
+from model_export.evaluation.places import PLACES, classify_places, junction_coverage, site_nodes
+from model_export.training.network import ModelConfig, build_model, save_checkpoint
 from model_export.world.tracks_io import read_tracks, write_tracks
 from service.maps import load_maps_dir
 from service.raster import get_preset

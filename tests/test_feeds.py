@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model_export.dataset import ExtractConfig, extract_samples
-from model_export.feeds import FeedMix, degrade
+from model_export.data.dataset import ExtractConfig, extract_samples
+from model_export.data.feeds import FeedMix, degrade
 from service.history import resample
 
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import shapely
 
+from model_export.data.samples import SPLITS, SampleSet
 from model_export.generate import generate
-from model_export.samples import SPLITS, SampleSet
 from model_export.world.tracks_io import read_tracks
 from service.maps import load_maps_dir
 from service.raster import DEFAULT_PRESET

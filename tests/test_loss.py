@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from model_export.loss import end_point_angles, mode_ade, mtp_loss, select_best_mode
-from model_export.network import ModelConfig, build_model
+from model_export.training.loss import end_point_angles, mode_ade, mtp_loss, select_best_mode
+from model_export.training.network import ModelConfig, build_model
 
 torch.set_num_threads(1)
 H = 4

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model_export import metrics as mt
+from model_export.evaluation import metrics as mt
 
 
 def setup() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -78,7 +78,7 @@ def test_shape_guards() -> None:
 
 # ----------------------------------------------------------------------------- Waymo-style and calibration
 
-from model_export.metrics import (  # noqa: E402
+from model_export.evaluation.metrics import (  # noqa: E402
     average_precision,
     soft_map,
     top_mode_calibration,

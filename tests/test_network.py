@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from model_export.network import (
+from model_export.training.network import (
     INPUT_NAMES,
     OUTPUT_NAMES,
     ModelConfig,

@@ -23,13 +23,13 @@ def _report_module() -> Any:
     return mod
 
 
-# Stands in for python: parses its arguments with the trainer's own parser (model_export.train.parse_args), records
+# Stands in for python: parses its arguments with the trainer's own parser (model_export.training.train.parse_args), records
 # the configuration it would train with in OUT/calls.jsonl and creates OUT/last.pt.
 FAKE_TRAIN = """#!/usr/bin/env bash
-shift 2  # -m model_export.train
+shift 2  # -m model_export.training.train
 exec "{python}" -c '
 import json, pathlib, sys
-from model_export.train import parse_args
+from model_export.training.train import parse_args
 cfg, resume = parse_args(sys.argv[1:])
 out = pathlib.Path(cfg.out); out.mkdir(parents=True, exist_ok=True)
 with open(out / "calls.jsonl", "a") as f:

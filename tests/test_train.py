@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from model_export.network import load_checkpoint
-from model_export.samples import SampleSet
-from model_export.train import TrainConfig, batch_indices, lr_at, main, normalisation_stats, train
+from model_export.data.samples import SampleSet
+from model_export.training.network import load_checkpoint
+from model_export.training.train import TrainConfig, batch_indices, lr_at, main, normalisation_stats, train
 from service.raster import RasterSpec
 
 pytestmark = pytest.mark.slow  # trains networks
@@ -21,7 +21,7 @@ S, H, K = 32, 12, 6
 
 
 def write_fake_samples(folder: Path, sizes: dict[str, int], seed: int = 0) -> Path:
-    """A samples folder in the :mod:`model_export.samples` format with 32 px rasters."""
+    """A samples folder in the :mod:`model_export.data.samples` format with 32 px rasters."""
     rng = np.random.default_rng(seed)
     spec = RasterSpec(name="test32", size_px=S, pixel_size_m=2.0, agent_px=(S / 2, S / 4),
                       history_steps=K, history_step_s=0.5, fade_delta=0.1)
@@ -155,7 +155,7 @@ def test_torchrun_two_cpu_processes_end_with_identical_weights(tmp_path: Path) -
 
     data = write_fake_samples(tmp_path / "samples" / "test32", {"train": 64, "val": 16, "test": 8})
     out = tmp_path / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "model_export.train",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "model_export.training.train",
            "--data", str(data), "--out", str(out), "--modes", "2", "--width", "0.25", "--hidden", "32", "--batch", "16",
            "--epochs", "2", "--threads", "1", "--no-progress"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
@@ -165,6 +165,6 @@ def test_torchrun_two_cpu_processes_end_with_identical_weights(tmp_path: Path) -
     assert start["ranks"] == 2 and end["event"] == "end" and end["ranks_identical"] is True
     assert end["steps"] == 2 * 4  # 64 samples / global batch 16, two epochs: each rank took 8 half-batches
     model, _, _ = load_checkpoint(out / "last.pt")
-    from model_export.distributed import weights_digest
+    from model_export.training.distributed import weights_digest
 
     assert weights_digest(model) == end["weights_sha256"]  # rank 0's checkpoint holds the agreed weights

@@ -55,7 +55,7 @@ def test_vehicles_drive_on_an_imported_map(tmp_path: Path, repo_root: Path) -> N
 
 
 def test_real_geometry_set_is_all_test(tmp_path: Path, repo_root: Path) -> None:
-    from model_export.realgeom import build
+    from model_export.data.realgeom import build
 
     maps = tmp_path / "maps-in"
     maps.mkdir()

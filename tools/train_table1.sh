@@ -11,7 +11,7 @@
 # together on 1 thread each, ~70 samples/s each).
 # DRIVE_SIDE (default empty): empty trains on the samples as rendered, which is how the shipped Table 1 models
 # were trained (they are *served* and evaluated canonicalised: `--drive-side right` for evaluate and export);
-# DRIVE_SIDE=right trains canonicalised too (left-hand sites mirrored, model_export.train --drive-side).
+# DRIVE_SIDE=right trains canonicalised too (left-hand sites mirrored, model_export.training.train --drive-side).
 # Resumable: rerunning continues every run from its last.pt; a finished leg is a no-op.
 # Usage: tools/train_table1.sh [DATA_SAMPLES_DIR] [RUNS_DIR]        e.g. tools/train_table1.sh data/default/samples/cpu96 runs/e20
 set -euo pipefail
@@ -28,7 +28,7 @@ mkdir -p "$RUNS"
 train() {  # $1 = modes, $2 = threads
   local e
   for e in $STAGES; do
-    "$PY" -m model_export.train --data "$DATA" --out "$RUNS/m$1" --modes "$1" --epochs "$e" --budget-min 0 \
+    "$PY" -m model_export.training.train --data "$DATA" --out "$RUNS/m$1" --modes "$1" --epochs "$e" --budget-min 0 \
       --lr "$LR" --threads "$2" --max-val 3000 --no-progress $([ -f "$RUNS/m$1/last.pt" ] && echo --resume) \
       ${DRIVE_SIDE:+--drive-side "$DRIVE_SIDE"} \
       >> "$RUNS/m$1.log" 2>&1

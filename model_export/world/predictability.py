@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from model_export.baselines import constant_turn_rate, constant_velocity, ekf_ctra
-from model_export.samples import VEHICLE_TYPES, SampleSet
+from model_export.data.samples import VEHICLE_TYPES, SampleSet
+from model_export.evaluation.baselines import constant_turn_rate, constant_velocity, ekf_ctra
 from service.raster import DEFAULT_PRESET
 
 JUNCTION_REACH_M = 40.0

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from model_export.samples import MANOEUVRES, SPLITS
+from model_export.data.samples import MANOEUVRES, SPLITS
 from model_export.world.roadnet import PAD_KINDS, Site
 from service.geometry import site_to_agent
 
@@ -186,7 +186,7 @@ def predictability_section(out: Path) -> list[str]:
              "6-s horizon, 6 states at 2 Hz, the project's own baselines (`python -m model_export.world.predictability`). "
              "Real: the paper's EKF on real mine data; real pickup trajectories at mine junctions (CV, constant turn "
              "rate). Within = ±25 %. The splits are measured as fed, clean and degraded histories mixed "
-             "(`model_export/feeds.py`); the last column is the test split's clean histories alone (the logged 10 Hz "
+             "(`model_export/data/feeds.py`); the last column is the test split's clean histories alone (the logged 10 Hz "
              "states, the way both real references were recorded).", "",
              "| figure | real | generated, train | generated, test | within (test) | test, clean histories only |",
              "|---|---|---|---|---|---|"]

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from model_export.samples import VEHICLE_TYPES as SAMPLE_VEHICLE_TYPES
+from model_export.data.samples import VEHICLE_TYPES as SAMPLE_VEHICLE_TYPES
 from service.geometry import SiteProjection
 
 Columns = dict[str, np.ndarray]

@@ -11,7 +11,7 @@ Two measurements on held-out samples, both in the site frame (where a planner us
   0.5 s and how much the newer prediction's error at that time improved on the older one's.
 
 ``predict`` is any callable (SampleSet) → (trajectories (N, M, H, 2) agent frame, probabilities (N, M)), e.g.
-:func:`model_export.evaluate.predict_model` bound to a model file.
+:func:`model_export.evaluation.evaluate.predict_model` bound to a model file.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from model_export.dataset import sample_history
-from model_export.samples import SampleSet
+from model_export.data.dataset import sample_history
+from model_export.data.samples import SampleSet
 from service.geometry import agent_to_site_batch
 from service.maps import SiteMap
 from service.raster import rasterize

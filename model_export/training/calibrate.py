@@ -1,4 +1,4 @@
-"""``python -m model_export.calibrate``: fit the probability temperature of a trained checkpoint on validation.
+"""``python -m model_export.training.calibrate``: fit the probability temperature of a trained checkpoint on validation.
 
 The MTP head's softmax is trained with cross-entropy on the mode the loss picks, which leaves the top
 probability over- or under-confident on new sites. Temperature scaling (Guo et al., 2017) divides the logits
@@ -6,11 +6,11 @@ by one scalar T, fitted here by minimising the negative log-likelihood of the *b
 the ground truth, the event the evaluation's reliability diagram scores) on the **validation** split; the test
 split is never looked at. T changes no trajectory and no ranking of modes, only how sharp the probabilities are.
 
-    python -m model_export.calibrate --checkpoint runs/v2/m5/best.pt --data data/default/samples/cpu96v2 \\
+    python -m model_export.training.calibrate --checkpoint runs/v2/m5/best.pt --data data/default/samples/cpu96v2 \\
         --out runs/v2/m5/calibrated.pt
 
 writes a copy of the checkpoint with ``model_config.logit_temperature = T`` and prints the validation ECE
-before and after (:func:`model_export.metrics.top_mode_calibration`).
+before and after (:func:`model_export.evaluation.metrics.top_mode_calibration`).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from model_export import metrics
+from model_export.evaluation import metrics
 
 #: Temperatures tried (log-spaced); the fit is a 1-D convex problem, a fine grid is exact enough.
 T_GRID = np.exp(np.linspace(np.log(0.25), np.log(6.0), 400))
@@ -54,8 +54,8 @@ def val_logits(checkpoint: Path, data: Path, max_samples: int | None = None, thr
     fed as the service feeds it (other-side sites mirrored)."""
     import torch
 
-    from model_export.network import load_checkpoint
-    from model_export.samples import SampleSet, model_inputs
+    from model_export.data.samples import SampleSet, model_inputs
+    from model_export.training.network import load_checkpoint
     from service.drive_side import mirror_agent_xy
 
     torch.set_num_threads(threads)
@@ -79,7 +79,7 @@ def calibrate(checkpoint: Path, data: Path, out: Path, max_samples: int | None =
     """Fit T on validation, write the calibrated checkpoint to ``out``; returns the figures."""
     import torch
 
-    from model_export.network import CHECKPOINT_FORMAT
+    from model_export.training.network import CHECKPOINT_FORMAT
 
     traj, logits, gt = val_logits(checkpoint, data, max_samples)
     best = metrics.ade_per_mode(traj, gt).argmin(axis=1)
@@ -100,7 +100,7 @@ def calibrate(checkpoint: Path, data: Path, out: Path, max_samples: int | None =
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m model_export.calibrate", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m model_export.training.calibrate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, type=Path)
     ap.add_argument("--data", required=True, type=Path, help="samples folder with val.npz, e.g. DATA/samples/cpu96v2")

@@ -1,10 +1,10 @@
 """Training beyond one process: ``torchrun`` + DistributedDataParallel, gloo on CPU, nccl on GPU.
 
-``python -m model_export.train`` runs alone when started alone, and as one of ``WORLD_SIZE`` ranks when started by
+``python -m model_export.training.train`` runs alone when started alone, and as one of ``WORLD_SIZE`` ranks when started by
 ``torchrun`` (which sets ``WORLD_SIZE``, ``RANK``, ``LOCAL_RANK`` and the rendezvous address)::
 
-    torchrun --nproc_per_node 2 -m model_export.train --data DATA/samples/cpu96v2 --out runs/ddp ...
-    torchrun --nproc_per_node 8 -m model_export.train --device cuda --preset paper ...   # one GPU per rank
+    torchrun --nproc_per_node 2 -m model_export.training.train --data DATA/samples/cpu96v2 --out runs/ddp ...
+    torchrun --nproc_per_node 8 -m model_export.training.train --device cuda --preset paper ...   # one GPU per rank
 
 Every rank draws the same global batch of ``--batch`` samples (same seed) and trains on its slice
 ``idx[rank::world]``; DDP averages the gradients, so the optimisation is that of one process with the same

@@ -1,6 +1,6 @@
 """Physics baselines, pure numpy: constant velocity and an EKF with a CTRA motion model.
 
-Inputs follow :mod:`model_export.samples`: ``history`` float (N, k, 7), oldest first, site frame,
+Inputs follow :mod:`model_export.data.samples`: ``history`` float (N, k, 7), oldest first, site frame,
 columns ``t_rel_s, x_m, y_m, heading_rad, speed_mps, accel_mps2, yaw_rate_radps`` (t_rel_s is
 0 at the newest row); rows before the first real state are NaN (front padding) and are skipped.
 ``pose`` float64 (N, 3) is the newest ``x_m, y_m, heading_rad`` (the agent frame's origin);
@@ -8,7 +8,7 @@ when omitted, the newest valid history row is used.
 
 Outputs are future positions (N, 1, H, 2) in the **agent frame** (metres, +x forward, +y left)
 at t = step_s, 2·step_s, …, H·step_s after the newest state — the same layout as the network's
-``trajectories`` with M = 1, so :mod:`model_export.metrics` applies unchanged.
+``trajectories`` with M = 1, so :mod:`model_export.evaluation.metrics` applies unchanged.
 
 The CTRA model (state ``[x, y, heading, speed, yaw_rate, accel]``) is integrated in sub-steps
 of at most ``EKFParams.sub_step_s`` with the mid-point heading, which needs no division by the

@@ -2,7 +2,7 @@
 
 Tracks (docs/design.md §Tracks format) — one row per state: ``site_id, track_id, t, x, y, heading, speed,
 accel, yaw_rate, length, width, vehicle_type`` in the site frame — plus the sites' GeoJSON
-maps become samples in the format of :mod:`model_export.samples`:
+maps become samples in the format of :mod:`model_export.data.samples`:
 
 * a sample every ``stride_s`` along a track where a full future exists;
 * the history is the raw states of the last ``(k−1)·step`` seconds, resampled by
@@ -18,7 +18,7 @@ sites are never seen in training.
 
 CLI (a mine's own logs enter here)::
 
-    python -m model_export.dataset --tracks logs.csv --maps maps/ --out data/mine/samples [--preset cpu96]
+    python -m model_export.data.dataset --tracks logs.csv --maps maps/ --out data/mine/samples [--preset cpu96]
 """
 
 from __future__ import annotations
@@ -37,8 +37,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 
-from model_export.feeds import FeedMix, degrade
-from model_export.samples import MANOEUVRES, SPLITS, VEHICLE_TYPES
+from model_export.data.feeds import FeedMix, degrade
+from model_export.data.samples import MANOEUVRES, SPLITS, VEHICLE_TYPES
 from service.geometry import site_to_agent
 from service.history import HistoryError, resample
 from service.maps import SiteMap, load_maps_dir
@@ -64,14 +64,14 @@ class ExtractConfig:
     max_gap_s: float = 2.0
     #: Samples whose track is this old or older get a full history; younger ones a short one.
     min_history_states: int = 1
-    #: The share of histories degraded as a fleet feed sends them, and how (:mod:`model_export.feeds`).
+    #: The share of histories degraded as a fleet feed sends them, and how (:mod:`model_export.data.feeds`).
     feeds: FeedMix = field(default_factory=FeedMix)
     feed_seed: int = 0
 
 
 @dataclass
 class RawSamples:
-    """Extracted samples before rendering (arrays as in :mod:`model_export.samples`, plus ``site_id``)."""
+    """Extracted samples before rendering (arrays as in :mod:`model_export.data.samples`, plus ``site_id``)."""
 
     arrays: dict[str, npt.NDArray[Any]]
     site_ids: list[str]  # per-sample site id, parallel to the arrays
@@ -85,7 +85,7 @@ class RawSamples:
 
 
 def classify_manoeuvre(future_agent_m: npt.NDArray[np.float64], speeds_mps: npt.NDArray[np.float64]) -> str:
-    """Label a future (H, 2, agent frame) with one of :data:`model_export.samples.MANOEUVRES`.
+    """Label a future (H, 2, agent frame) with one of :data:`model_export.data.samples.MANOEUVRES`.
 
     ``stop``: the vehicle is below 0.5 m/s at some future step or moves < 2 m in total.
     Otherwise the heading change between the start (+x) and the direction of the last two
@@ -377,7 +377,7 @@ def summarise_counts(raw: RawSamples) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m model_export.dataset", description="Tracks + maps → pre-rendered samples.")
+    ap = argparse.ArgumentParser(prog="python -m model_export.data.dataset", description="Tracks + maps → pre-rendered samples.")
     ap.add_argument("--tracks", required=True, help="tracks file (.csv or .parquet), site frame or lon/lat")
     ap.add_argument("--maps", required=True, help="folder of site .geojson maps")
     ap.add_argument("--out", required=True, help="output folder; samples go to OUT/<preset>/")
@@ -385,7 +385,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--stride-s", type=float, default=1.0, help="seconds between samples of a track")
     ap.add_argument("--degraded-share", type=float, default=0.0,
-                    help="share of histories degraded as a fleet feed sends them (model_export/feeds.py); 0 = clean")
+                    help="share of histories degraded as a fleet feed sends them (model_export/data/feeds.py); 0 = clean")
     args = ap.parse_args(argv)
     from model_export.world.tracks_io import read_tracks
 

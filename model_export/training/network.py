@@ -78,7 +78,7 @@ class ModelConfig:
     last_channel: int = 1280
     drive_side: str | None = None  # traffic side it is trained for / fed (service.drive_side); None: as rendered
     #: probabilities = softmax(logits / T); 1 while training, fitted on the validation split afterwards
-    #: (``python -m model_export.calibrate``) so a top probability of p is right about p of the time
+    #: (``python -m model_export.training.calibrate``) so a top probability of p is right about p of the time
     logit_temperature: float = 1.0
 
     def __post_init__(self) -> None:

@@ -1,6 +1,6 @@
-"""Train the MTP network on pre-rendered samples (:mod:`model_export.samples`).
+"""Train the MTP network on pre-rendered samples (:mod:`model_export.data.samples`).
 
-    python -m model_export.train --data DATA/samples/cpu96 --out runs/m5            # M = 5, 10 epochs
+    python -m model_export.training.train --data DATA/samples/cpu96 --out runs/m5            # M = 5, 10 epochs
 
 Design points:
 
@@ -42,11 +42,18 @@ import numpy.typing as npt
 import torch
 from tqdm import tqdm
 
-from model_export import distributed
-from model_export.evaluate import validation_metrics
-from model_export.loss import mtp_loss
-from model_export.network import ModelConfig, MTPNet, build_model, count_parameters, load_checkpoint, save_checkpoint
-from model_export.samples import SampleSet, model_inputs
+from model_export.data.samples import SampleSet, model_inputs
+from model_export.evaluation.evaluate import validation_metrics
+from model_export.training import distributed
+from model_export.training.loss import mtp_loss
+from model_export.training.network import (
+    ModelConfig,
+    MTPNet,
+    build_model,
+    count_parameters,
+    load_checkpoint,
+    save_checkpoint,
+)
 from service.drive_side import mirror_agent_xy, mirror_states
 
 
@@ -80,7 +87,7 @@ class TrainConfig:
     progress: bool = True
     raster_preset: str | None = None  # None: whatever the data folder holds; else must match
     drive_side: str | None = None  # "right"/"left": train on that traffic side, other-side sites mirrored
-    device: str = "cpu"  # "cpu" or "cuda"; under torchrun one process per device (model_export.distributed)
+    device: str = "cpu"  # "cpu" or "cuda"; under torchrun one process per device (model_export.training.distributed)
 
     def __post_init__(self) -> None:
         if self.modes < 1:
@@ -470,7 +477,7 @@ def _finish(run: _Run, ranks: distributed.Ranks, stop_reason: str) -> dict[str, 
 def parse_args(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
     """The CLI arguments → (the training configuration, whether to resume)."""
     d = TrainConfig()
-    ap = argparse.ArgumentParser(prog="python -m model_export.train", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m model_export.training.train", description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", required=True, help="samples folder, e.g. DATA/samples/cpu96")
     ap.add_argument("--out", required=True, help="run folder, e.g. runs/m5")
     ap.add_argument("--modes", type=int, default=d.modes)

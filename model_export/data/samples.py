@@ -1,6 +1,6 @@
 """On-disk format of pre-rendered training samples, and its reader.
 
-Written by ``model_export.dataset`` (from tracks + maps), read by training, baselines and
+Written by ``model_export.data.dataset`` (from tracks + maps), read by training, baselines and
 evaluation. One folder per raster preset: ``DATA/samples/<preset>/``, holding for each split
 (``train``, ``val``, ``test``):
 
@@ -83,7 +83,7 @@ class SampleSet:
             raise ValueError(f"split {split!r} is not one of {SPLITS}")
         meta_path = folder / "meta.json"
         if not meta_path.is_file():
-            raise ValueError(f"{meta_path}: missing; build the samples with python -m model_export.dataset")
+            raise ValueError(f"{meta_path}: missing; build the samples with python -m model_export.data.dataset")
         meta = json.loads(meta_path.read_text())
         spec = RasterSpec.model_validate(meta["raster_spec"])
         with np.load(folder / f"{split}.npz") as z:
@@ -105,7 +105,7 @@ class SampleSet:
         """Drive side of each site of this split (index = the ``site`` array's value).
 
         From ``meta.json``'s ``drive_side``; samples built before that key existed fall back to the
-        dataset's maps (``<folder>/../../maps/<site>.geojson``, the layout ``model_export.dataset`` writes).
+        dataset's maps (``<folder>/../../maps/<site>.geojson``, the layout ``model_export.data.dataset`` writes).
         """
         if self._site_sides is not None:
             return self._site_sides

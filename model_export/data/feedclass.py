@@ -1,6 +1,6 @@
 """The same held-out windows fed at each input quality, to measure what a worse feed costs.
 
-A dataset's test split mixes clean and degraded histories at random (:mod:`model_export.feeds`). To see what
+A dataset's test split mixes clean and degraded histories at random (:mod:`model_export.data.feeds`). To see what
 each kind of feed costs, this module cuts the split's windows again from the tracks, once per class, with every
 history fed the same way, and renders them with the model's raster spec. Classes:
 
@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from model_export.dataset import ExtractConfig, RawSamples, extract_samples, render_split
-from model_export.feeds import FeedMix
-from model_export.samples import SampleSet
+from model_export.data.dataset import ExtractConfig, RawSamples, extract_samples, render_split
+from model_export.data.feeds import FeedMix
+from model_export.data.samples import SampleSet
 from service.maps import SiteMap
 from service.raster import RasterSpec
 

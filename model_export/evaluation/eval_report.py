@@ -1,4 +1,4 @@
-"""The evaluation's Markdown report and plots (:func:`write_report`), from :func:`model_export.evaluate.evaluate`'s result."""
+"""The evaluation's Markdown report and plots (:func:`write_report`), from :func:`model_export.evaluation.evaluate.evaluate`'s result."""
 
 from __future__ import annotations
 
@@ -105,7 +105,7 @@ def write_report(res: dict[str, Any], out: Path) -> Path:
              "the lateral / longitudinal thresholds (1.0 / 2.0 m at 3 s, 2.2 / 4.4 m at 6 s, scaled 0.5–1.0 by the initial "
              "speed); soft mAP per manoeuvre class, averaged. ECE: top-mode probability against how often the top mode "
              "is the best (lowest ADE) one. Junction coverage: at junctions, the share of samples where some mode leaves "
-             "the junction by the branch the vehicle took (`model_export/places.py`). Off-road: modes whose path leaves "
+             "the junction by the branch the vehicle took (`model_export/evaluation/places.py`). Off-road: modes whose path leaves "
              "drivable ground, and those still carrying probability after the service's filter.", ""]
     if res.get("checks"):
         lines += ["## Targets", "", "| check | value | target | met |", "|---|---|---|---|"]
@@ -132,7 +132,7 @@ def write_report(res: dict[str, Any], out: Path) -> Path:
             lines += ["", "### Per input-quality class, the same windows re-fed (minADE m, × clean 2 Hz)", "",
                       "clean_2hz: the logged states on the 2 Hz grid with accel and yaw rate; 1hz: 1 Hz updates; "
                       "no_derivatives: 2 Hz without accel or yaw rate; fleet: 1 Hz, 1 m position noise, 0.02 rad course "
-                      "noise, 0.2 m/s speed noise, no accel or yaw rate (`model_export/feedclass.py`).", ""]
+                      "noise, 0.2 m/s speed noise, no accel or yaw rate (`model_export/data/feedclass.py`).", ""]
             lines += _feeds_table(res[f"feeds_{key}"])
         lines.append("")
     if has_rel:

@@ -1,15 +1,15 @@
-"""``python -m model_export.realgeom``: a real-geometry evaluation set — simulated driving on real mine maps.
+"""``python -m model_export.data.realgeom``: a real-geometry evaluation set — simulated driving on real mine maps.
 
 The generated test split measures the model on the generator's own geometry. This set measures transfer to real
 geometry: the maps are real (a drone-survey mask converted with ``python -m model_export.mapimport mask``), the
 road network is read from them (:mod:`model_export.world.from_map`), and the generator's drivers drive on it. It
-is never used for training: every site goes to the ``test`` split, so ``python -m model_export.evaluate --data
+is never used for training: every site goes to the ``test`` split, so ``python -m model_export.evaluation.evaluate --data
 OUT`` reports on it directly.
 
     python -m model_export.mapimport mask ../shared/real-maps/jiangtong-drivable-mask.png --out /tmp/jt \\
         --site-id jiangtong --pixel-size-m 0.15 --corner=-2269.8,1103.025 --crs local --origin 117.70,29.00
-    python -m model_export.realgeom --maps /tmp/jt --out data/real-jiangtong --duration-s 900 --vehicles 16
-    python -m model_export.evaluate --data data/real-jiangtong --model mtp_m5=models/default.onnx --out reports/real-jiangtong
+    python -m model_export.data.realgeom --maps /tmp/jt --out data/real-jiangtong --duration-s 900 --vehicles 16
+    python -m model_export.evaluation.evaluate --data data/real-jiangtong --model mtp_m5=models/default.onnx --out reports/real-jiangtong
 
 Writes ``OUT/maps/`` (copies of the maps), ``OUT/tracks.parquet``, ``OUT/samples/<preset>/`` (all in ``test``),
 ``OUT/networks/<site_id>.png`` (the road network read from each map, with the tracks) and ``OUT/manifest.json``.
@@ -30,7 +30,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from model_export.dataset import ExtractConfig, build_samples, content_hash
+from model_export.data.dataset import ExtractConfig, build_samples, content_hash
 from service.maps import load_maps_dir, render_bitmap
 from service.raster import DEFAULT_PRESET
 
@@ -65,10 +65,10 @@ def build(maps: Path, out: Path, *, duration_s: float = 900.0, n_vehicles: int =
     """Simulate driving on every map of ``maps`` and cut an all-``test`` sample set; returns the manifest.
 
     ``degraded_share`` (default: the generator's, so the set is fed like the generated test split) of the
-    histories are degraded as fleet feeds send them (:mod:`model_export.feeds`)."""
+    histories are degraded as fleet feeds send them (:mod:`model_export.data.feeds`)."""
     from tqdm import tqdm
 
-    from model_export.feeds import FeedMix
+    from model_export.data.feeds import FeedMix
     from model_export.generate import DEFAULT_DEGRADED_SHARE
     from model_export.world.driving import simulate_site
     from model_export.world.from_map import network_summary, site_from_map
@@ -107,7 +107,7 @@ def build(maps: Path, out: Path, *, duration_s: float = 900.0, n_vehicles: int =
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m model_export.realgeom", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m model_export.data.realgeom", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--maps", required=True, type=Path, help="folder of real site maps (the map contract)")
     ap.add_argument("--out", required=True, type=Path)

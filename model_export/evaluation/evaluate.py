@@ -1,28 +1,28 @@
-"""``python -m model_export.evaluate``: the paper's Table 1 and what a planner's engineers need beside it.
+"""``python -m model_export.evaluation.evaluate``: the paper's Table 1 and what a planner's engineers need beside it.
 
 On the held-out **test sites** of a dataset (and, with ``--real DIR``, side by side on a real-geometry set built
-by :mod:`model_export.realgeom`), for the physics baselines — EKF (CTRA), constant velocity, constant turn rate
+by :mod:`model_export.data.realgeom`), for the physics baselines — EKF (CTRA), constant velocity, constant turn rate
 (CTRV) — and every ``--model NAME=PATH``:
 
 * **Table 1**: minADE, minFDE (m), miss rate (best mode's final error > 2 m, Argoverse), brier-minFDE;
 * **Waymo-style** miss rate and soft mAP at 3 s and 6 s (lateral / longitudinal thresholds scaled by the
-  initial speed, :mod:`model_export.metrics`);
+  initial speed, :mod:`model_export.evaluation.metrics`);
 * **calibration**: a reliability diagram of the top mode's probability against how often it is the best mode,
   and its ECE;
 * **breakdowns**: per horizon (2, 4, 6 s), per vehicle type, per place (junction / pad / bend / road,
-  :mod:`model_export.places`), per input quality of the split as fed (clean / degraded history), per manoeuvre
+  :mod:`model_export.evaluation.places`), per input quality of the split as fed (clean / degraded history), per manoeuvre
   and drive side; **junction coverage** (some mode takes the branch the vehicle took);
 * the share of modes off drivable ground, raw and after the service's filter (:func:`service.decode.decode`);
-* with ``--feeds``: the same windows re-fed at each input quality (:mod:`model_export.feedclass`), minADE per
+* with ``--feeds``: the same windows re-fed at each input quality (:mod:`model_export.data.feedclass`), minADE per
   class and against clean 2 Hz;
 * with ``--stability``: top-mode shifts under 1 cm / 1 mrad perturbations and between predictions 0.5 s apart
-  (:mod:`model_export.stability`).
+  (:mod:`model_export.evaluation.stability`).
 
-Writes ``OUT/evaluation.json`` and ``OUT/evaluation.md`` (:mod:`model_export.eval_report`) with PNGs.
+Writes ``OUT/evaluation.json`` and ``OUT/evaluation.md`` (:mod:`model_export.evaluation.eval_report`) with PNGs.
 
 Example::
 
-    python -m model_export.evaluate --data data/default --real data/real-jiangtong --feeds --stability \\
+    python -m model_export.evaluation.evaluate --data data/default --real data/real-jiangtong --feeds --stability \\
         --model mtp_m5=models/default.onnx --out reports
 """
 
@@ -39,10 +39,10 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from model_export import metrics
-from model_export.baselines import constant_turn_rate, constant_velocity, ekf_ctra
-from model_export.places import PLACES, SiteNodes, classify_places, junction_coverage, site_nodes
-from model_export.samples import MANOEUVRES, VEHICLE_TYPES, SampleSet, model_inputs
+from model_export.data.samples import MANOEUVRES, VEHICLE_TYPES, SampleSet, model_inputs
+from model_export.evaluation import metrics
+from model_export.evaluation.baselines import constant_turn_rate, constant_velocity, ekf_ctra
+from model_export.evaluation.places import PLACES, SiteNodes, classify_places, junction_coverage, site_nodes
 from service.decode import decode
 from service.drive_side import mirror_agent_xy
 from service.geometry import agent_to_site_batch
@@ -51,7 +51,7 @@ from service.raster import DEFAULT_PRESET
 from service.render import draw_modes, encode_png
 
 if TYPE_CHECKING:
-    from model_export.network import MTPNet
+    from model_export.training.network import MTPNet
     from service.model import LoadedModel
 
 
@@ -110,7 +110,7 @@ def predict_model(
         return t.astype(np.float64), p.astype(np.float64)
     import torch
 
-    from model_export.network import load_checkpoint
+    from model_export.training.network import load_checkpoint
 
     torch.set_num_threads(2)
     model, cfg, _ = load_checkpoint(path)
@@ -154,7 +154,7 @@ def predict(
 
 
 def validation_metrics(model: "MTPNet", ds: SampleSet, batch: int = 256, max_samples: int | None = None) -> dict[str, Any]:
-    """The training loop's validation: :func:`model_export.metrics.summarise` (minADE, minFDE, miss rate,
+    """The training loop's validation: :func:`model_export.evaluation.metrics.summarise` (minADE, minFDE, miss rate,
     brier-minFDE, top-1) of :func:`predict` on (the first ``max_samples`` of) ``ds``."""
     traj, probs = predict(model, ds, batch, max_samples)
     gt = np.asarray(ds.arrays["future"][: traj.shape[0]], dtype=np.float64)
@@ -347,8 +347,8 @@ def read_set_tracks(data: Path, sites: dict[str, SiteMap]) -> dict[str, npt.NDAr
 
 def feed_classes(cols: dict[str, npt.NDArray[Any]] | None, ds: SampleSet, sites: dict[str, SiteMap],
                  models: dict[str, Path], drive_side: str | None, max_samples: int = 3000) -> dict[str, Any]:
-    """minADE per input-quality class (:mod:`model_export.feedclass`) on the same windows, and against clean 2 Hz."""
-    from model_export.feedclass import FEED_CLASSES, feed_class_sets
+    """minADE per input-quality class (:mod:`model_export.data.feedclass`) on the same windows, and against clean 2 Hz."""
+    from model_export.data.feedclass import FEED_CLASSES, feed_class_sets
 
     if cols is None:
         raise ValueError("no tracks.parquet / tracks.csv beside the samples to re-feed the windows from")
@@ -372,9 +372,9 @@ def feed_classes(cols: dict[str, npt.NDArray[Any]] | None, ds: SampleSet, sites:
 
 def stability_figures(cols: dict[str, npt.NDArray[Any]] | None, ds: SampleSet, sites: dict[str, SiteMap], model: Path,
                       drive_side: str | None, n: int = 2000, consecutive_sites: int = 8) -> dict[str, Any]:
-    """:mod:`model_export.stability` on the split: perturbations, and predictions 0.5 s apart on a few sites."""
-    from model_export import stability
-    from model_export.feedclass import feed_class_sets
+    """:mod:`model_export.evaluation.stability` on the split: perturbations, and predictions 0.5 s apart on a few sites."""
+    from model_export.data.feedclass import feed_class_sets
+    from model_export.evaluation import stability
 
     def run(s: SampleSet) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         return predict_model(model, s, drive_side=drive_side)
@@ -433,7 +433,7 @@ def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path,
              drive_side: str | None = "model", real: Path | None = None, feeds: bool = False, stability: bool = False,
              max_feed_samples: int = 3000, candidate: str = "mtp_m5") -> dict[str, Any]:
     """Everything of the module docstring; writes ``report_dir/evaluation.{json,md}`` and figures."""
-    from model_export.eval_report import write_report
+    from model_export.evaluation.eval_report import write_report
 
     report_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = report_dir / "figures"
@@ -458,12 +458,12 @@ def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m model_export.evaluate", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m model_export.evaluation.evaluate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True, type=Path, help="dataset folder (with maps/ and samples/)")
     ap.add_argument("--preset", default=DEFAULT_PRESET)
     ap.add_argument("--model", action="append", default=[], help="NAME=PATH (.pt checkpoint or .onnx), e.g. mtp_m5=models/default.onnx")
-    ap.add_argument("--real", type=Path, default=None, help="a real-geometry set (python -m model_export.realgeom) to report beside")
+    ap.add_argument("--real", type=Path, default=None, help="a real-geometry set (python -m model_export.data.realgeom) to report beside")
     ap.add_argument("--feeds", action="store_true", help="re-feed the windows at each input quality (needs the tracks)")
     ap.add_argument("--stability", action="store_true", help="perturbation and consecutive-prediction stability")
     ap.add_argument("--candidate", default="mtp_m5", help="the model the targets are checked for")
