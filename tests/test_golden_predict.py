@@ -115,3 +115,21 @@ def test_golden_requests_cover_the_filter_and_the_derivation() -> None:
     assert math.isclose(sum(m["probability"] for m in berm), 1.0, abs_tol=1e-9)
     assert by_id["pickup-3"]["warnings"][0]["code"] == "short_history"
     assert all(m["probability"] == m["raw_probability"] for p in unfiltered["predictions"] for m in p["modes"])
+
+
+def test_readme_request_gives_the_readme_answer(client: AppClient) -> None:
+    """The README's copy-pasteable request, sent as it stands, answers what the README shows (probabilities there
+    are rounded to 4 decimals)."""
+    import re
+
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    body = re.search(r"-d '(\{.*?\})'\n", text, re.S)
+    shown = re.search(r"```json\n(.*?)\n```", text, re.S)
+    assert body and shown, "README.md lost its request or its answer block"
+    r = client.post("/predict", body.group(1).encode())
+    assert r.status_code == 200, r.text
+    got, want = r.json(), json.loads(shown.group(1))
+    for p in got["predictions"]:
+        for m in p["modes"]:
+            m["probability"], m["raw_probability"] = round(m["probability"], 4), round(m["raw_probability"], 4)
+    _close(got, want, "readme", 1.5e-3)
