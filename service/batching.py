@@ -165,10 +165,6 @@ class MicroBatcher:
             self._thread.join(timeout_s)
             self._thread = None
 
-    @property
-    def running(self) -> bool:
-        return self._thread is not None and self._thread.is_alive() and not self._stopping
-
     # ---- load
 
     @property

@@ -34,12 +34,6 @@ def wrap_angle(angle_rad: npt.ArrayLike) -> Any:
     return float(out) if out.ndim == 0 else out
 
 
-def rotation_matrix(angle_rad: float) -> FloatArray:
-    """2x2 rotation matrix for a counter-clockwise rotation by ``angle_rad``."""
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[c, -s], [s, c]], dtype=np.float64)
-
-
 def site_to_agent(points_xy_m: npt.ArrayLike, origin_xy_m: npt.ArrayLike, heading_rad: float) -> FloatArray:
     """Express site-frame points (..., 2) in the agent frame at ``origin_xy_m`` facing ``heading_rad``."""
     p = np.asarray(points_xy_m, dtype=np.float64) - np.asarray(origin_xy_m, dtype=np.float64)

@@ -687,11 +687,6 @@ def _loader_main(argv: list[str]) -> int:
     return 0
 
 
-def window_polygon(corners_site_m: npt.NDArray[np.float64]) -> Polygon:
-    """A polygon from four site-frame corners (helper for clipping raster windows)."""
-    return Polygon(corners_site_m)
-
-
 __all__ = [
     "Bitmap",
     "MapError",

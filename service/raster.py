@@ -74,12 +74,6 @@ class RasterSpec(BaseModel):
         """Agent position in image coordinates (u right, v down), pixels."""
         return (self.agent_px[0], self.size_px - self.agent_px[1])
 
-    def raster_from_agent(self) -> npt.NDArray[np.float64]:
-        """3x3 homogeneous transform: agent frame (metres) → image (u, v pixels)."""
-        u0, v0 = self.origin_uv
-        s = 1.0 / self.pixel_size_m
-        return np.array([[0.0, -s, u0], [-s, 0.0, v0], [0.0, 0.0, 1.0]], dtype=np.float64)
-
     def agent_to_pixels(self, points_agent_m: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Agent-frame points (..., 2) metres → image (u, v) pixels (..., 2)."""
         p = np.asarray(points_agent_m, dtype=np.float64)
