@@ -9,9 +9,11 @@ accepting, in-flight requests get ``MMP_GRACEFUL_TIMEOUT_S`` to finish, and the 
 A second signal skips the drain delay.
 
 SIGHUP reloads the maps folder without a restart (as ``POST /admin/reload-maps`` does): all files
-or none, a bad file or a dropped site is logged and the maps already loaded keep serving. It is
-handled from the first statement of this module on: one that arrives while the model and maps
-are still loading is logged and applied once the server is up.
+or none, a bad file or a dropped site is logged and the maps already loaded keep serving. Then it
+reloads ``MMP_MODEL_PATH`` (as ``POST /admin/reload-model`` does): a bad file is logged and the old
+model keeps serving, an unchanged one (same sha256) is left alone. It is handled from the first
+statement of this module on: one that arrives while the model and maps are still loading is logged
+and applied once the server is up.
 """
 
 from __future__ import annotations
@@ -200,11 +202,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         backlog=ACCEPT_BATCH,
     )
     server = DrainingServer(config, on_drain=state.begin_drain, drain_delay_s=settings.drain_delay_s,
-                            on_reload=lambda: state.reload_maps("SIGHUP"))
+                            on_reload=lambda: state.reload_on_signal("SIGHUP"))
     if hasattr(signal, "SIGHUP"):
         signal.signal(signal.SIGHUP, server.request_reload)
         if _EARLY_SIGHUP:
-            log.info("SIGHUP received during start-up; the maps are reloaded once the server is up",
+            log.info("SIGHUP received during start-up; the maps and the model are reloaded once the server is up",
                      extra={"signals": len(_EARLY_SIGHUP)})
             server.request_reload(signal.SIGHUP, None)
     server.run()

@@ -17,7 +17,8 @@ call shares its ``max_batch`` places max-min fairly among the queued requests (:
 small request waiting behind a large one rides in the very next call instead of waiting for all of it.
 
 Bounded queue: agents admitted but not yet running (being prepared or queued) may not exceed
-``max_queue_agents``; :meth:`admit` refuses beyond that with ``Unavailable("queue_full")``.
+``max_queue_agents``; :meth:`admit` refuses beyond that with ``Unavailable("queue_full")``. ``backlog`` (optional)
+counts agents admitted elsewhere against the same bound: during a model swap, those on the other model's batcher.
 """
 
 from __future__ import annotations
@@ -129,6 +130,7 @@ class MicroBatcher:
         max_queue_agents: int,
         on_batch: Callable[[int, float], None] | None = None,
         name: str = "mmp-infer",
+        backlog: Callable[[], int] | None = None,
     ) -> None:
         if max_batch < 1 or max_queue_agents < 1 or max_wait_s < 0:
             raise ValueError(f"max_batch {max_batch}, max_queue_agents {max_queue_agents} must be >= 1, max_wait_s >= 0")
@@ -138,6 +140,7 @@ class MicroBatcher:
         self.max_queue_agents = max_queue_agents
         self._on_batch = on_batch
         self._name = name
+        self._backlog = backlog
         self._cond = threading.Condition()
         self._queue: deque[_Job] = deque()
         self._queued_agents = 0
@@ -181,22 +184,28 @@ class MicroBatcher:
     def running_agents(self) -> int:
         return self._running_agents
 
+    def _counted_agents(self) -> int:
+        """What the queue bound applies to: :attr:`admitted_agents` plus the ``backlog``."""
+        return self.admitted_agents + (self._backlog() if self._backlog is not None else 0)
+
     def check_capacity(self) -> None:
         """Cheap early refusal (before parsing a body) when the queue is already full."""
         if self._stopping:
             raise Unavailable("stopping", "the service is shutting down")
-        if self.admitted_agents >= self.max_queue_agents:
-            raise Unavailable("queue_full", f"inference queue is full ({self.admitted_agents} agents waiting)")
+        counted = self._counted_agents()
+        if counted >= self.max_queue_agents:
+            raise Unavailable("queue_full", f"inference queue is full ({counted} agents waiting)")
 
     def admit(self, agents: int) -> Ticket:
         """Reserve room for ``agents``; ``Unavailable('queue_full')`` when the bound would be passed."""
         with self._cond:
             if self._stopping:
                 raise Unavailable("stopping", "the service is shutting down")
-            if self.admitted_agents + agents > self.max_queue_agents:
+            counted = self._counted_agents()
+            if counted + agents > self.max_queue_agents:
                 raise Unavailable(
                     "queue_full",
-                    f"inference queue is full ({self.admitted_agents} agents waiting, limit {self.max_queue_agents})",
+                    f"inference queue is full ({counted} agents waiting, limit {self.max_queue_agents})",
                 )
             self._pending_agents += agents
             return Ticket(agents)

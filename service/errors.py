@@ -42,4 +42,12 @@ class Forbidden(PermissionError):
 
 
 class ReloadFailed(RuntimeError):
-    """A map reload found a bad file; the maps already loaded keep serving (→ 409). The message names the file."""
+    """A map or model reload found a bad file; what is loaded keeps serving (→ 409). The message names the file.
+
+    ``extra``: members added to the error body (a model reload's ``model``: the one still serving); without it a
+    map reload's body lists the ``sites`` still served.
+    """
+
+    def __init__(self, message: str, extra: dict[str, Any] | None = None) -> None:
+        self.extra = extra
+        super().__init__(message)

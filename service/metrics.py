@@ -61,6 +61,14 @@ class Gauge:
     def __init__(self, registry: prom.CollectorRegistry, name: str, help_text: str,
                  labelnames: Sequence[str] = ()) -> None:
         self._metric = prom.Gauge(PREFIX + name, help_text, labelnames, registry=registry)
+        self._labelnames = tuple(labelnames)
+
+    def remove(self, **labels: str) -> None:
+        """Drop one label set's series (a no-op when it is not there)."""
+        try:
+            self._metric.remove(*(labels[n] for n in self._labelnames))
+        except KeyError:
+            pass
 
     def set(self, value: float, **labels: str) -> None:
         (self._metric.labels(**labels) if labels else self._metric).set(value)
@@ -110,10 +118,14 @@ class ServiceMetrics:
         self.warnings = Counter(r, "prediction_warnings_total", "Warnings attached to predictions, by code.",
                                 ("code",))
         self.ready = Gauge(r, "ready", "1 when the service is ready (model and maps loaded, warmed up, not draining).")
-        self.model_info = Gauge(r, "model_info", "The loaded model (value 1).", ("name", "version", "sha256"))
+        self.model_info = Gauge(r, "model_info", "The model serving (value 1; a swapped-out model's series is "
+                                "removed).", ("name", "version", "sha256"))
         self.sites = Gauge(r, "sites_loaded", "Site maps loaded.")
         self.map_reloads = Counter(r, "map_reloads_total", "Map folder reloads (SIGHUP or POST /admin/reload-maps), "
                                    "by result: ok, or failed (the old maps kept serving).", ("result",))
+        self.model_reloads = Counter(r, "model_reloads_total", "Model file reloads (SIGHUP or POST "
+                                     "/admin/reload-model), by result: ok (swapped, or the file was unchanged), or "
+                                     "failed (the old model kept serving).", ("result",))
         self.transport_refused = Counter(
             r, "transport_refused_total", "Connections the transport answered and closed before the app saw a "
             "request, by reason: header_too_large, header_timeout, body_timeout, connection_limit, evicted.",

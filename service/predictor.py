@@ -11,6 +11,11 @@ worker thread. Only a small request (at most ``MMP_INLINE_MAX_AGENTS`` agents, b
 a fraction of a millisecond of work) is prepared and serialized on the event loop, where two
 thread hops would cost more than the work itself; inference never runs there.
 
+Model hot swap (``POST /admin/reload-model``, SIGHUP): the model, its raster spec and its batcher form one
+:class:`Generation`. A request reads ``Predictor.gen`` once and carries it in :class:`Prepared`, so it is rasterized
+for, inferred by and answered as one model; a swap replaces ``gen`` in one assignment and stops the old batcher once
+the requests that picked it are done (:meth:`Predictor.swap`).
+
 Per agent, site frame throughout (``docs/design.md`` §Frames): when the model declares a ``drive_side`` and the
 site drives on the other side, raster and state vector are mirrored for the model (:mod:`service.drive_side`) and
 its trajectories mirrored back in decode.
@@ -19,10 +24,12 @@ its trajectories mirrored back in decode.
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import logging
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -36,8 +43,8 @@ from service.errors import RequestInvalid, TooLarge, Unavailable, UnknownSite
 from service.intake import Intake, entry, intake, parse_request, precheck_request
 from service.maps import SiteMap, load_maps_dir
 from service.metrics import ServiceMetrics
-from service.model import LoadedModel, load_model
-from service.raster import prepare_site, rasterize_batch
+from service.model import LoadedModel, ModelError, load_model
+from service.raster import RasterSpec, prepare_site, rasterize_batch
 from service.render import draw_modes, encode_png
 from service.schemas import PredictRequest
 from service.settings import Settings
@@ -51,6 +58,10 @@ INLINE_MAX_BODY_BYTES = 16 * 1024  # bodies up to this size are parsed on the ev
 PROVISIONAL_BYTES_PER_AGENT = 4096
 
 Lifecycle = Literal["warming_up", "ready", "draining", "stopped", "failed"]
+
+#: After a model swap, how long the previous model's batcher waits for the requests admitted on it before it stops
+#: (they all finish on the previous model; one still unfinished then gets 503 'stopping').
+RETIRE_TIMEOUT_S = 60.0
 
 
 # After a request with a body this large (~100 agents), the C heap is trimmed, so the pages its parse, rasters and
@@ -95,12 +106,35 @@ def load_resources(settings: Settings) -> Resources:
     return Resources(model=model, sites=sites)
 
 
+def model_ref(model: LoadedModel) -> dict[str, Any]:
+    """What every answer's ``model`` member says."""
+    md = model.metadata
+    return {"name": md.name, "version": md.version, "sha256": model.sha256,
+            "modes": md.modes, "horizon_s": md.horizon_s, "step_s": md.step_s}
+
+
+@dataclass(eq=False)
+class Generation:
+    """One model with everything built for it: its raster spec, its own :class:`MicroBatcher` (whose worker is the
+    only thread calling this model's session) and what answers say about it. Built once, never changed (but for
+    ``inflight``); a model swap replaces the predictor's whole generation in one assignment. A request reads the
+    generation once and keeps it to the end, so rasters made with a model's spec are inferred by that model."""
+
+    model: LoadedModel
+    spec: RasterSpec
+    batcher: MicroBatcher
+    model_ref: dict[str, Any]
+    number: int = 1
+    inflight: int = 0  # requests that picked this generation and have not finished inference (event loop only)
+
+
 @dataclass
 class Prepared:
     """One request's agents, ready for the model. Arrays have N rows."""
 
     request: PredictRequest
     site: SiteMap
+    gen: Generation  # the model the rasters were made for and that infers them
     agent_ids: list[str]
     intake: Intake
     poses: npt.NDArray[np.float64]  # (N, 3) site frame x_m, y_m, heading_rad
@@ -118,27 +152,122 @@ class Predictor:
     """Owns the model, the sites, the batcher and the preparation threads for one app."""
 
     def __init__(self, resources: Resources, settings: Settings, metrics: ServiceMetrics) -> None:
-        self.model = resources.model
         self.sites = resources.sites
         self.settings = settings
         self.metrics = metrics
-        self.spec = self.model.spec
-        md = self.model.metadata
-        self.model_ref: dict[str, Any] = {
-            "name": md.name, "version": md.version, "sha256": self.model.sha256,
-            "modes": md.modes, "horizon_s": md.horizon_s, "step_s": md.step_s,
-        }
         self.state: Lifecycle = "warming_up"
-        self.batcher = MicroBatcher(
-            self.model.run,
-            max_batch=settings.max_batch_agents,
-            max_wait_s=settings.max_wait_s,
-            max_queue_agents=settings.max_queue_agents,
-            on_batch=self._on_batch,
-        )
+        self._draining: list[Generation] = []  # previous generations still finishing their requests
+        self._retiring: set[asyncio.Task[None]] = set()
+        self.gen = self._generation(resources.model, 1)
         self.executor = ThreadPoolExecutor(max_workers=settings.prepare_threads, thread_name_prefix="mmp-prep")
-        metrics.model_info.set(1, name=md.name, version=md.version, sha256=self.model.sha256)
+        self._set_model_info(None, self.gen)
         metrics.sites.set(len(self.sites))
+
+    # ---- the active generation (read ``self.gen`` once where one request needs several of these)
+
+    @property
+    def model(self) -> LoadedModel:
+        return self.gen.model
+
+    @property
+    def spec(self) -> RasterSpec:
+        return self.gen.spec
+
+    @property
+    def batcher(self) -> MicroBatcher:
+        return self.gen.batcher
+
+    @property
+    def model_ref(self) -> dict[str, Any]:
+        return self.gen.model_ref
+
+    def _generation(self, model: LoadedModel, number: int) -> Generation:
+        """A generation for ``model`` (its batcher not started yet)."""
+        batcher: MicroBatcher | None = None
+
+        def backlog() -> int:  # across a swap, agents admitted on the other model count against the one queue bound
+            return sum(g.batcher.admitted_agents for g in (self.gen, *self._draining) if g.batcher is not batcher)
+
+        batcher = MicroBatcher(
+            model.run,
+            max_batch=self.settings.max_batch_agents,
+            max_wait_s=self.settings.max_wait_s,
+            max_queue_agents=self.settings.max_queue_agents,
+            on_batch=self._on_batch,
+            name="mmp-infer" if number == 1 else f"mmp-infer-{number}",
+            backlog=backlog,
+        )
+        return Generation(model=model, spec=model.spec, batcher=batcher, model_ref=model_ref(model), number=number)
+
+    def _set_model_info(self, old: Generation | None, new: Generation) -> None:
+        """``mmp_model_info``: value 1 for the active model only."""
+        if old is not None:
+            ref = old.model_ref
+            self.metrics.model_info.remove(name=ref["name"], version=ref["version"], sha256=ref["sha256"])
+        ref = new.model_ref
+        self.metrics.model_info.set(1, name=ref["name"], version=ref["version"], sha256=ref["sha256"])
+
+    def load(self) -> tuple[int, int]:
+        """(queued, admitted) agents over the active model and any previous one still draining."""
+        gens = [self.gen, *self._draining]
+        return (sum(g.batcher.queued_agents for g in gens), sum(g.batcher.admitted_agents for g in gens))
+
+    # ---- model swap
+
+    def build_generation(self, path: Path, unless_sha256: str | None = None) -> Generation | None:
+        """Blocking (off the event loop): load the model file at ``path`` (:func:`load_model` validates it), prepare the
+        sites' raster tables for its spec and warm it up. None when the file's sha256 is ``unless_sha256``.
+        Raises :class:`ModelError` naming the file and the problem."""
+        if unless_sha256 is not None:
+            try:
+                if hashlib.sha256(path.read_bytes()).hexdigest() == unless_sha256:
+                    return None
+            except OSError:
+                pass  # load_model names the problem
+        model = load_model(path, intra_op_threads=self.settings.ort_intra_op_threads)
+        gen = self._generation(model, self.gen.number + 1)
+        try:
+            for site in self.sites.values():  # the reload lock keeps the maps from changing meanwhile
+                prepare_site(site, gen.spec)
+            sizes = (1, self.settings.max_batch_agents) if self.settings.max_batch_agents > 1 else (1,)
+            model.warmup(self.settings.warmup_runs, sizes)
+        except Exception as exc:
+            raise ModelError(f"{path}: warm-up failed: {str(exc).strip().splitlines()[0] if str(exc) else exc!r}") from None
+        return gen
+
+    def swap(self, gen: Generation) -> Generation:
+        """On the event loop: start ``gen``'s batcher and serve from it from now on (one assignment). Requests already
+        admitted finish on the previous generation, whose batcher stops once they are done. Returns the previous one."""
+        gen.batcher.start()
+        old = self.gen
+        self._draining.append(old)
+        self.gen = gen
+        self._set_model_info(old, gen)
+        if self.state == "failed":  # a warm-up failure is cured by a model that warmed up
+            self.state = "ready"
+        task = asyncio.get_running_loop().create_task(self._retire(old))
+        self._retiring.add(task)
+        task.add_done_callback(self._retiring.discard)
+        return old
+
+    def cancel_retirements(self) -> None:
+        """At shutdown (on the event loop): stop waiting for swapped-out models; :meth:`close` stops their batchers."""
+        for task in list(self._retiring):
+            task.cancel()
+
+    async def _retire(self, old: Generation) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + RETIRE_TIMEOUT_S
+        while old.inflight > 0 and loop.time() < deadline:
+            await asyncio.sleep(0.01)
+        if old.inflight > 0:
+            log.warning("previous model still has requests after the swap; stopping its batcher",
+                        extra={"sha256": old.model.sha256, "requests": old.inflight})
+        await asyncio.to_thread(old.batcher.stop)
+        if old in self._draining:
+            self._draining.remove(old)
+        log.info("previous model retired", extra={"sha256": old.model.sha256, "generation": old.number,
+                                                  "batches": old.batcher.batches})
 
     # ---- lifecycle
 
@@ -150,13 +279,15 @@ class Predictor:
         """Blocking: the sites' raster tables (:func:`service.raster.prepare_site`), then warm-up inferences at
         batch 1 and at the maximum batch. Returns seconds."""
         t0 = time.perf_counter()
-        self.prepare_sites(self.sites)
+        gen = self.gen
+        for site in self.sites.values():
+            prepare_site(site, gen.spec)
         sizes = (1, self.settings.max_batch_agents) if self.settings.max_batch_agents > 1 else (1,)
-        self.model.warmup(self.settings.warmup_runs, sizes)
+        gen.model.warmup(self.settings.warmup_runs, sizes)
         return time.perf_counter() - t0
 
     def start(self) -> None:
-        self.batcher.start()
+        self.gen.batcher.start()
 
     def mark_ready(self) -> None:
         if self.state == "warming_up":
@@ -168,7 +299,8 @@ class Predictor:
 
     def close(self) -> None:
         self.state = "stopped"
-        self.batcher.stop()
+        for gen in [self.gen, *self._draining]:
+            gen.batcher.stop()
         self.executor.shutdown(wait=True, cancel_futures=True)
 
     def readiness(self) -> tuple[bool, str | None]:
@@ -176,12 +308,12 @@ class Predictor:
             return True, None
         return False, self.state
 
-    def _admissible(self) -> None:
+    def _admissible(self, gen: Generation) -> None:
         if self.state in ("warming_up", "failed"):
             raise Unavailable("not_ready", "the model is warming up" if self.state == "warming_up" else "warm-up failed")
         if self.state == "stopped":
             raise Unavailable("stopping", "the service is shutting down")
-        self.batcher.check_capacity()
+        gen.batcher.check_capacity()
 
     # ---- the pipeline
 
@@ -211,54 +343,66 @@ class Predictor:
         return await asyncio.wrap_future(self.executor.submit(fn, *args))
 
     async def _run(self, body: bytes, info: dict[str, Any] | None, single: bool) -> tuple[Prepared, BatchOutput]:
-        self._admissible()
+        gen = self.gen  # read once: this request is prepared for, and inferred by, this model
+        self._admissible(gen)
+        gen.inflight += 1
+        try:
+            return await self._run_on(gen, body, info, single)
+        finally:
+            gen.inflight -= 1
+
+    async def _run_on(self, gen: Generation, body: bytes, info: dict[str, Any] | None,
+                      single: bool) -> tuple[Prepared, BatchOutput]:
+        batcher = gen.batcher
         t0 = time.perf_counter()
         if len(body) <= INLINE_MAX_BODY_BYTES and self.settings.inline_max_agents > 0:
             req = self._parse(body)  # small: cheaper here than a thread hop
             if len(req.agents) <= self.settings.inline_max_agents:
-                prepared, ticket = self._prepare(req, single, t0)
+                prepared, ticket = self._prepare(gen, req, single, t0)
             else:
                 # admitted here, before waiting for a thread: the wait counts against the queue bound
                 site = self._check(req, single)
-                early = self.batcher.admit(len(req.agents))
-                prepared, ticket = await self._prepare_in_pool(req, single, t0, early, site)
+                early = batcher.admit(len(req.agents))
+                prepared, ticket = await self._prepare_in_pool(gen, req, single, t0, early, site)
         else:
             # provisional, see above; capped at the per-request limit so an oversized request gets its 413, not a 503
             guess = min(len(body) // PROVISIONAL_BYTES_PER_AGENT, self.settings.max_agents_per_request)
-            early = self.batcher.admit(max(1, guess))
-            prepared, ticket = await self._prepare_in_pool(body, single, t0, early)
+            early = batcher.admit(max(1, guess))
+            prepared, ticket = await self._prepare_in_pool(gen, body, single, t0, early)
         try:
             n = len(prepared.agent_ids)
             if info is not None:
                 info["agents"] = n
                 info["site_id"] = prepared.site.site_id
             self.metrics.request_agents.observe(n)
-            out = await self.batcher.infer(ticket, prepared.rasters, prepared.states)
+            out = await batcher.infer(ticket, prepared.rasters, prepared.states)
         finally:
-            self.batcher.release(ticket)
+            batcher.release(ticket)
         self.metrics.stage.observe(out.queue_s, stage="queue")
         self.metrics.stage.observe(out.infer_s, stage="infer")
         return prepared, out
 
-    async def _prepare_in_pool(self, req: PredictRequest | bytes, single: bool, t0: float, early: Ticket,
-                               site: SiteMap | None = None) -> tuple[Prepared, Ticket]:
+    async def _prepare_in_pool(self, gen: Generation, req: PredictRequest | bytes, single: bool, t0: float,
+                               early: Ticket, site: SiteMap | None = None) -> tuple[Prepared, Ticket]:
         """``_prepare`` on a worker thread, holding the ``early`` reservation while it waits (released on any failure)."""
         try:
-            cfut: Future[tuple[Prepared, Ticket]] = self.executor.submit(self._prepare, req, single, t0, early, site)
+            cfut: Future[tuple[Prepared, Ticket]] = self.executor.submit(self._prepare, gen, req, single, t0, early,
+                                                                         site)
         except BaseException:
-            self.batcher.release(early)
+            gen.batcher.release(early)
             raise
         try:
             return await asyncio.wrap_future(cfut)
         except asyncio.CancelledError:
-            cfut.add_done_callback(lambda f: self._release_abandoned(f, early))  # its tickets must go back
+            cfut.add_done_callback(lambda f: self._release_abandoned(gen, f, early))  # its tickets must go back
             raise
 
-    def _release_abandoned(self, cfut: Future[tuple[Prepared, Ticket]], early: Ticket | None = None) -> None:
+    def _release_abandoned(self, gen: Generation, cfut: Future[tuple[Prepared, Ticket]],
+                           early: Ticket | None = None) -> None:
         if early is not None:
-            self.batcher.release(early)  # idempotent: a no-op when _prepare released or used it
+            gen.batcher.release(early)  # idempotent: a no-op when _prepare released or used it
         if not cfut.cancelled() and cfut.exception() is None:
-            self.batcher.release(cfut.result()[1])
+            gen.batcher.release(cfut.result()[1])
 
     def _parse(self, body: bytes) -> PredictRequest:
         precheck_request(body, self.settings.max_agents_per_request, self.settings.max_history_states)
@@ -274,13 +418,14 @@ class Predictor:
             raise RequestInvalid([entry(["body", "agents"], f"POST /v1/render takes exactly one agent, got {n}", "too_long")])
         return self._site(req.site_id)
 
-    def _prepare(self, req: PredictRequest | bytes, single: bool, t0: float, early: Ticket | None = None,
-                 site: SiteMap | None = None) -> tuple[Prepared, Ticket]:
+    def _prepare(self, gen: Generation, req: PredictRequest | bytes, single: bool, t0: float,
+                 early: Ticket | None = None, site: SiteMap | None = None) -> tuple[Prepared, Ticket]:
         """Parse (when given bytes), check limits, admit, validate and resample, rasterize.
 
         ``early`` is a reservation made before the thread hop: kept when it matches the agent count, else
         swapped for an exact one (which may be refused with 503 queue_full). ``site`` skips the checks done then.
         """
+        batcher = gen.batcher
         ticket: Ticket | None = early
         try:
             if isinstance(req, bytes):
@@ -289,33 +434,33 @@ class Predictor:
                 site = self._check(req, single)
             n = len(req.agents)
             if ticket is not None and ticket.agents != n:
-                self.batcher.release(ticket)
+                batcher.release(ticket)
                 ticket = None
             if ticket is None:
-                ticket = self.batcher.admit(n)
+                ticket = batcher.admit(n)
         except BaseException:
             if ticket is not None:
-                self.batcher.release(ticket)
+                batcher.release(ticket)
             raise
+        spec = gen.spec
         try:
-            agents = intake(req, site, self.spec, max_history_states=self.settings.max_history_states,
+            agents = intake(req, site, spec, max_history_states=self.settings.max_history_states,
                             max_gap_s=self.settings.max_history_gap_s, bounds_margin_m=self.settings.bounds_margin_m)
             t1 = time.perf_counter()
-            spec = self.spec
             rasters = np.empty((n, spec.size_px, spec.size_px, 3), dtype=np.uint8)
             rasterize_batch(site, agents.histories, agents.sizes_m, spec, out=rasters)
             states = agents.states
-            mirrored = needs_mirror(site.drive_side, self.model.metadata.drive_side)
+            mirrored = needs_mirror(site.drive_side, gen.model.metadata.drive_side)
             if mirrored:
                 mirror_rasters_inplace(rasters)
                 states = mirror_states(states)
             t2 = time.perf_counter()
         except BaseException:
-            self.batcher.release(ticket)
+            batcher.release(ticket)
             raise
         self.metrics.stage.observe(t1 - t0, stage="validate")
         self.metrics.stage.observe(t2 - t1, stage="rasterize")
-        prepared = Prepared(request=req, site=site, agent_ids=[a.agent_id for a in req.agents], intake=agents,
+        prepared = Prepared(request=req, site=site, gen=gen, agent_ids=[a.agent_id for a in req.agents], intake=agents,
                             poses=agents.poses, rasters=rasters, states=states, mirrored=mirrored)
         return prepared, ticket
 
@@ -377,8 +522,9 @@ class Predictor:
         return body
 
     def _serialize(self, prepared: Prepared, dec: Decoded) -> bytes:
-        md = self.model.metadata
-        doc = response.answer(prepared.site, prepared.request.frame, self.model_ref, prepared.agent_ids,
+        gen = prepared.gen
+        md = gen.model.metadata
+        doc = response.answer(prepared.site, prepared.request.frame, gen.model_ref, prepared.agent_ids,
                               prepared.intake.t_newest, prepared.warnings, dec, md.horizon_steps, md.step_s)
         return response.to_bytes(doc)
 
@@ -386,6 +532,6 @@ class Predictor:
         dec = self._decode(prepared, out)
         self._add_filter_warnings(prepared, dec.all_failed)
         raster = prepared.rasters[0][:, ::-1] if prepared.mirrored else prepared.rasters[0]  # the real world, unmirrored
-        img = draw_modes(np.ascontiguousarray(raster), self.spec, dec.agent_paths[0], dec.probability[0].tolist(),
+        img = draw_modes(np.ascontiguousarray(raster), prepared.gen.spec, dec.agent_paths[0], dec.probability[0].tolist(),
                          dec.drivable[0].tolist())
         return encode_png(img)

@@ -62,8 +62,9 @@ def fixture_probabilities(modes: int) -> np.ndarray:
 def build_model_proto(
     *, spec: RasterSpec = TEST_SPEC, modes: int = 3, horizon_steps: int = 12, step_s: float = 0.5,
     softmax: bool = True, fixed_batch: bool = False, graph_size_px: int | None = None,
+    logits: tuple[float, ...] | None = None,
 ) -> Any:
-    """The fixture graph as an ``onnx.ModelProto`` (no metadata attached)."""
+    """The fixture graph as an ``onnx.ModelProto`` (no metadata attached). ``logits`` replaces ``LOGITS``."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
@@ -77,7 +78,7 @@ def build_model_proto(
         numpy_helper.from_array(np.array([1], dtype=np.int64), "ax1"),
         numpy_helper.from_array(np.array([-1, 1, 1, 1], dtype=np.int64), "shape4"),
         numpy_helper.from_array(np.array([[1e-3 / 255.0]], dtype=np.float32), "eps"),
-        numpy_helper.from_array(np.array([LOGITS[:modes]], dtype=np.float32), "L"),
+        numpy_helper.from_array(np.array([(logits or LOGITS)[:modes]], dtype=np.float32), "L"),
     ]
     nodes = [
         helper.make_node("Slice", ["state", "s0", "s1", "ax1"], ["speed"]),
@@ -120,7 +121,7 @@ def write_fixture_model(path: Path, *, metadata: ModelMetadata | None | bool = T
     """Write the fixture model; ``metadata=False`` leaves it out, a ModelMetadata overrides it."""
     import onnx
 
-    graph_kw = {k: v for k, v in kw.items() if k in ("softmax", "fixed_batch", "graph_size_px")}
+    graph_kw = {k: v for k, v in kw.items() if k in ("softmax", "fixed_batch", "graph_size_px", "logits")}
     meta_kw = {k: v for k, v in kw.items() if k in ("spec", "modes", "horizon_steps", "step_s")}
     proto = build_model_proto(**meta_kw, **graph_kw)
     if metadata is True:

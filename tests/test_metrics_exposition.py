@@ -32,6 +32,7 @@ GOLDEN: dict[str, tuple[str, set[str], tuple[float, ...]]] = {
     "mmp_model_info": ("gauge", {"name", "version", "sha256"}, ()),
     "mmp_sites_loaded": ("gauge", set(), ()),
     "mmp_map_reloads": ("counter", {"result"}, ()),
+    "mmp_model_reloads": ("counter", {"result"}, ()),
     "mmp_transport_refused": ("counter", {"reason"}, ()),
 }
 SUFFIXES = {"counter": {"_total"}, "gauge": {""}, "histogram": {"_bucket", "_sum", "_count"}}
@@ -57,6 +58,7 @@ def _record_one_of_each(m: ServiceMetrics) -> None:
     m.model_info.set(1, name="mtp", version="2", sha256="ab" * 32)
     m.sites.set(3)
     m.map_reloads.inc(result="ok")
+    m.model_reloads.inc(result="ok")
     m.transport_refused.inc(reason="header_timeout")
 
 

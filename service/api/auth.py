@@ -35,4 +35,5 @@ def token_ok(settings: Settings, authorization: str) -> bool:
 async def require_admin(request: Request) -> None:
     """Admin calls need a configured token: 403 while ``MMP_API_TOKEN`` is unset (the edge checks the token itself)."""
     if app_state(request).settings.api_token is None:
-        raise Forbidden("admin calls are disabled: set MMP_API_TOKEN to enable them (or send SIGHUP to reload maps)")
+        raise Forbidden("admin calls are disabled: set MMP_API_TOKEN to enable them (or send SIGHUP to reload the maps and the "
+                        "model)")

@@ -62,6 +62,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
                 await state.warm_task
             except (asyncio.CancelledError, Exception):  # a failed warm-up was logged by the task
                 pass
+            predictor.cancel_retirements()
             await asyncio.to_thread(predictor.close)
             if state.reload_executor is not None:
                 state.reload_executor.shutdown(wait=False, cancel_futures=True)

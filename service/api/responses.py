@@ -39,6 +39,9 @@ def add_exception_handlers(app: FastAPI) -> None:
         return error_response(403, str(exc), request)
 
     async def reload_failed(request: Request, exc: Exception) -> Response:
+        assert isinstance(exc, ReloadFailed)
+        if exc.extra is not None:
+            return error_response(409, str(exc), request, **exc.extra)
         st = app_state(request)
         return error_response(409, str(exc), request, sites=sorted(st.predictor.sites) if st.predictor else None)
 

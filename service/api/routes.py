@@ -75,8 +75,9 @@ def add_routes(app: FastAPI) -> None:
     async def metrics(request: Request) -> Response:
         st = app_state(request)
         if st.predictor is not None:
-            st.metrics.queue_depth.set(st.predictor.batcher.queued_agents)
-            st.metrics.preparing.set(st.predictor.batcher.admitted_agents - st.predictor.batcher.queued_agents)
+            queued, admitted = st.predictor.load()  # a swapped-out model still draining included
+            st.metrics.queue_depth.set(queued)
+            st.metrics.preparing.set(admitted - queued)
         st.metrics.ready.set(1 if st.readiness()[0] else 0)
         return Response(st.metrics.render(), media_type=METRICS_CONTENT_TYPE)
 
@@ -107,3 +108,23 @@ def add_routes(app: FastAPI) -> None:
         """Reads every `*.geojson` of MMP_MAPS_DIR (the configured folder only: nothing in the request names a path)
         and swaps the whole set in at once; requests already being prepared finish on the old maps."""
         return JSONResponse(await app_state(request).reload_maps("admin"))
+
+    @app.post(
+        "/admin/reload-model", tags=["operations"],
+        summary="Reload the model file without a restart (as SIGHUP does), swapping it in under load",
+        dependencies=[Depends(require_admin)],
+        responses={
+            200: {"description": "`status` `reloaded` (the new model serves: `model`, `previous_sha256`, `took_s`) "
+                  "or `unchanged` (the file's sha256 is the one serving; nothing swapped)."},
+            401: ERROR_401,
+            403: {"model": ErrorResponse, "description": "Admin calls are disabled (MMP_API_TOKEN unset)."},
+            409: {"model": ErrorResponse, "description": "The model file is missing, corrupt or fails validation "
+                  "(named in `detail`); the old model keeps serving (`model`)."},
+            503: ERROR_503,
+        },
+    )
+    async def reload_model(request: Request) -> JSONResponse:
+        """Reads MMP_MODEL_PATH again (the configured path only: nothing in the request names a path), validates,
+        prepares and warms the model up off the event loop, then swaps it in at once; requests already admitted
+        finish on the old model. Readiness stays 200 throughout."""
+        return JSONResponse(await app_state(request).reload_model("admin"))
