@@ -264,3 +264,22 @@ class AppClient:
         self.loop.call_soon_threadsafe(self.loop.stop)
         self._thread.join(10)
         self.loop.close()
+
+
+def demo_maps_dir(folder: Path) -> Path:
+    """``folder`` created, holding only the hand-made demo site's map."""
+    import shutil
+
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.copy(DEMO_MAP, folder / "demo-pit.geojson")
+    return folder
+
+
+def fixture_app(tmp_path: Path, maps: Path, **settings: Any) -> AppClient:
+    """An in-process app on a fresh fixture model, no warm-up, with ``settings`` (``MMP_*`` fields) on top."""
+    from service.api import create_app
+    from service.settings import Settings
+
+    model = write_fixture_model(tmp_path / "m.onnx")
+    return AppClient(create_app(Settings(model_path=model, maps_dir=maps, warmup_runs=0, **settings)))
+

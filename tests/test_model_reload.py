@@ -4,7 +4,6 @@ model, a bad file is refused with 409 and the old model keeps serving."""
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import threading
 import time
@@ -16,10 +15,11 @@ import httpx
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 from service_helpers import (
-    DEMO_MAP,
     TEST_SPEC,
     AppClient,
     body,
+    demo_maps_dir,
+    fixture_app,
     free_port,
     road_agent,
     start_server,
@@ -27,9 +27,7 @@ from service_helpers import (
     write_fixture_model,
 )
 
-from service.api import create_app
 from service.raster import RasterSpec
-from service.settings import Settings
 
 TOKEN = "model-swap-token"
 AUTH = {"authorization": f"Bearer {TOKEN}"}
@@ -43,15 +41,10 @@ OTHER = {"spec": SPEC_48, "logits": (0.0, 1.5, -1.0)}
 
 @pytest.fixture()
 def maps_dir(tmp_path: Path) -> Path:
-    d = tmp_path / "maps"
-    d.mkdir()
-    shutil.copy(DEMO_MAP, d / "demo-pit.geojson")
-    return d
+    return demo_maps_dir(tmp_path / "maps")
 
 
-def _client(tmp_path: Path, maps: Path, **kw: Any) -> AppClient:
-    model = write_fixture_model(tmp_path / "m.onnx")
-    return AppClient(create_app(Settings(model_path=model, maps_dir=maps, warmup_runs=0, **kw)))
+_client = fixture_app
 
 
 @pytest.fixture()

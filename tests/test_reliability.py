@@ -19,6 +19,8 @@ from service_helpers import (
     REPO,
     AppClient,
     body,
+    demo_maps_dir,
+    fixture_app,
     free_port,
     road_agent,
     start_server,
@@ -27,8 +29,6 @@ from service_helpers import (
 )
 
 from service.__main__ import main
-from service.api import create_app
-from service.settings import Settings
 
 pytestmark = pytest.mark.slow  # real servers, reloads and threads under load
 
@@ -125,15 +125,10 @@ def test_empty_maps_folder_exits_with_one_line(tmp_path: Path, monkeypatch: pyte
 
 @pytest.fixture()
 def maps_dir(tmp_path: Path) -> Path:
-    d = tmp_path / "maps"
-    d.mkdir()
-    shutil.copy(DEMO_MAP, d / "demo-pit.geojson")
-    return d
+    return demo_maps_dir(tmp_path / "maps")
 
 
-def _client(tmp_path: Path, maps: Path, **kw: Any) -> AppClient:
-    model = write_fixture_model(tmp_path / "m.onnx")
-    return AppClient(create_app(Settings(model_path=model, maps_dir=maps, warmup_runs=0, **kw)))
+_client = fixture_app
 
 
 @pytest.fixture()
