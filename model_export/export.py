@@ -36,7 +36,7 @@ import torch
 from model_export.data.samples import SampleSet
 from model_export.evaluation import metrics
 from model_export.evaluation.evaluate import onnx_predict
-from model_export.training.network import INPUT_NAMES, OUTPUT_NAMES, MTPNet, load_checkpoint
+from model_export.training.network import INPUT_NAMES, OUTPUT_NAMES, MTPNet, load_checkpoint, save_checkpoint
 from service.model import LoadedModel, ModelMetadata, attach_metadata, load_model
 from service.raster import RasterSpec
 
@@ -104,6 +104,26 @@ def build_metadata(
         training_data=training, evaluation=evaluation or {}, quantization=quantization, network=network,
         drive_side=side,  # type: ignore[arg-type]  # checked by ModelMetadata
     )
+
+
+#: What the base checkpoint beside a model file keeps of its training checkpoint (no optimizer state, no RNG).
+BASE_CHECKPOINT_KEYS = ("train_config", "raster_spec", "data_hash", "calibration", "epoch", "best_val")
+
+
+def base_checkpoint_path(onnx_path: Path) -> Path:
+    """Where the torch checkpoint of a model file lives: beside it, ``<name>.pt`` (``models/default.pt``)."""
+    return onnx_path.with_suffix(".pt")
+
+
+def write_base_checkpoint(model: MTPNet, path: Path, onnx_sha256: str, extra: dict[str, Any],
+                          drive_side: str | None = None) -> Path:
+    """The weights and configuration of the model an ONNX file was exported from, so fine-tuning (adaptation to a
+    mine) starts from exactly the served model: its config (with the calibrated temperature), its weights, the
+    ``onnx_sha256`` of the file it matches, the ``served_drive_side`` the service feeds it (the file's metadata), and
+    :data:`BASE_CHECKPOINT_KEYS` of the training checkpoint."""
+    keep = {k: extra[k] for k in BASE_CHECKPOINT_KEYS if k in extra}
+    save_checkpoint(path, model, onnx_sha256=onnx_sha256, served_drive_side=drive_side or model.config.drive_side, **keep)
+    return path
 
 
 def write_model(onnx_plain: Path, out: Path, metadata: ModelMetadata) -> LoadedModel:
@@ -257,6 +277,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--parity-samples", type=int, default=256)
     ap.add_argument("--int8", type=Path, help="try the int8 variants; write the best passing one here (none: no file)")
     ap.add_argument("--report", type=Path, default=Path("reports/export.json"))
+    ap.add_argument("--no-base-checkpoint", action="store_true",
+                    help="do not write the torch checkpoint beside the ONNX file (OUT with .pt; adaptation starts from it)")
     ap.add_argument("--drive-side", choices=("right", "left"), default=None,
                     help="the traffic side the service feeds the model (default: the checkpoint's own); for a checkpoint "
                          "trained before drive-side canonicalisation existed, whose config has none")
@@ -288,6 +310,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.1f} MB, sha256 {lm.sha256[:12]}…); parity {par}")
         if par["max_abs_traj_m"] > PARITY_TOL_M:
             raise SystemExit(f"error: onnxruntime and torch differ by {par['max_abs_traj_m']:.2e} m > {PARITY_TOL_M} m")
+        if not args.no_base_checkpoint:
+            base = write_base_checkpoint(model, base_checkpoint_path(args.out), lm.sha256, extra, side)
+            report["base_checkpoint"] = {"path": str(base), "bytes": base.stat().st_size}
         gt = test.arrays["future"].astype(np.float64)
         fp_traj, fp_prob = onnx_predict(lm, test)
         fp_ade = float(metrics.min_ade(fp_traj, gt).mean())

@@ -288,6 +288,12 @@ def test_training_for_one_drive_side(tmp_path: Path) -> None:
     rep = json.loads(report.read_text())
     gt = test.arrays["future"].astype(np.float64)
     assert rep["fp32"]["min_ade_test"] == pytest.approx(float(metrics.min_ade(t_model.astype(np.float64), gt).mean()), abs=1e-4)
+    # the base checkpoint beside the file: the exported weights, tied to the file by its hash, no optimizer
+    from model_export.training.network import load_checkpoint as load_ckpt
+
+    base, base_cfg, base_extra = load_ckpt(export.base_checkpoint_path(onnx_path))
+    assert base_extra["onnx_sha256"] == lm.sha256 and "optimizer" not in base_extra
+    assert base_extra["served_drive_side"] == "right" and rep["base_checkpoint"]["path"] == str(onnx_path.with_suffix(".pt"))
     with pytest.raises(SystemExit, match="trained for right"):
         export.main(["--checkpoint", str(out / "last.pt"), "--data", str(folder), "--out", str(tmp_path / "x.onnx"),
                      "--report", str(report), "--drive-side", "left"])
