@@ -227,10 +227,7 @@ class Predictor:
         model = load_model(path, intra_op_threads=self.settings.ort_intra_op_threads)
         gen = self._generation(model, self.gen.number + 1)
         try:
-            for site in self.sites.values():  # the reload lock keeps the maps from changing meanwhile
-                prepare_site(site, gen.spec)
-            sizes = (1, self.settings.max_batch_agents) if self.settings.max_batch_agents > 1 else (1,)
-            model.warmup(self.settings.warmup_runs, sizes)
+            self._prepare_and_warm(gen)  # the reload lock keeps the maps from changing meanwhile
         except Exception as exc:
             raise ModelError(f"{path}: warm-up failed: {str(exc).strip().splitlines()[0] if str(exc) else exc!r}") from None
         return gen
@@ -279,12 +276,15 @@ class Predictor:
         """Blocking: the sites' raster tables (:func:`service.raster.prepare_site`), then warm-up inferences at
         batch 1 and at the maximum batch. Returns seconds."""
         t0 = time.perf_counter()
-        gen = self.gen
+        self._prepare_and_warm(self.gen)
+        return time.perf_counter() - t0
+
+    def _prepare_and_warm(self, gen: Generation) -> None:
+        """Blocking: every site's raster tables for ``gen``'s spec, then its warm-up inferences (batch 1 and max)."""
         for site in self.sites.values():
             prepare_site(site, gen.spec)
         sizes = (1, self.settings.max_batch_agents) if self.settings.max_batch_agents > 1 else (1,)
         gen.model.warmup(self.settings.warmup_runs, sizes)
-        return time.perf_counter() - t0
 
     def start(self) -> None:
         self.gen.batcher.start()
