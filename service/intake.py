@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -49,6 +49,10 @@ class Intake:
     histories: list[ResampledHistory]
     sizes_m: list[tuple[float, float]]  # (length_m, width_m)
     warnings: list[list[dict[str, str]]]
+    #: Per agent, the states as received (t s, x m, y m), site frame, before resampling: what live accuracy
+    #: (:mod:`service.accuracy`) scores earlier predictions against.
+    observed: list[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]] = \
+        field(default_factory=list)
 
     @property
     def poses(self) -> npt.NDArray[np.float64]:
@@ -245,7 +249,7 @@ def intake(req: PredictRequest, site: SiteMap, spec: RasterSpec, *, max_history_
         warnings.append(agent_warnings(h, site, spec, bounds_margin_m))
     if errors:
         raise RequestInvalid(errors[:MAX_ERRORS])
-    return Intake(histories, sizes, warnings)
+    return Intake(histories, sizes, warnings, [(c["t"], c["x"], c["y"]) for c in cols])
 
 
 def project(site: SiteMap, cols: list[dict[str, Any]]) -> list[dict[str, Any]]:

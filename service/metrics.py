@@ -35,6 +35,9 @@ LATENCY_BUCKETS_S: tuple[float, ...] = (
 #: Agents per request / per onnxruntime call.
 COUNT_BUCKETS: tuple[float, ...] = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
 
+#: Metres: live displacement and ADE of scored predictions (service/accuracy.py).
+DISTANCE_BUCKETS_M: tuple[float, ...] = (0.1, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 32.0)
+
 STAGES = ("validate", "rasterize", "queue", "infer", "filter", "serialize")
 
 
@@ -130,6 +133,36 @@ class ServiceMetrics:
             r, "transport_refused_total", "Connections the transport answered and closed before the app saw a "
             "request, by reason: header_too_large, header_timeout, body_timeout, connection_limit, evicted.",
             ("reason",))
+
+        # ---- live accuracy (service/accuracy.py): labels are site, vehicle type, horizon and model role, never ids
+        live = ("site", "vehicle_type", "model")
+        self.live_scored = Counter(r, "live_scored_predictions_total", "Predictions scored against where the vehicle "
+                                   "went next, by site, vehicle type and model (active, shadow).", live)
+        self.live_ade = Histogram(r, "live_ade_meters", "ADE of scored predictions over their observed steps, metres, "
+                                  "by mode: best (minADE) or top (the most probable mode).", DISTANCE_BUCKETS_M,
+                                  (*live, "mode"))
+        self.live_displacement = Histogram(
+            r, "live_displacement_meters", "Displacement of scored predictions at a horizon (2, 4, 6 s), metres, by "
+            "mode: best (the closest mode at that time) or top (the most probable mode).", DISTANCE_BUCKETS_M,
+            (*live, "horizon_s", "mode"))
+        self.live_misses = Counter(r, "live_misses_total", "Scored predictions whose best mode ended more than 2 m "
+                                   "from where the vehicle was at the final time.", live)
+        self.live_offroad = Counter(r, "live_offroad_paths_total", "Scored predictions whose realised path left the "
+                                    "site's drivable ground (a map out of date, or a position feed in error).", live)
+        self.accuracy_drift = Gauge(r, "accuracy_drift_ratio", "Live minADE over the rolling window divided by the "
+                                    "model's offline minADE from its metadata, by site and model role.",
+                                    ("site", "model"))
+        self.accuracy_agents = Gauge(r, "accuracy_buffer_agents", "Agents whose recent predictions the live-accuracy "
+                                     "buffer holds.")
+        self.accuracy_bytes = Gauge(r, "accuracy_buffer_bytes", "Estimated memory of the live-accuracy buffer, bytes.")
+        self.accuracy_dropped = Counter(
+            r, "accuracy_dropped_total", "Predictions (or scoring jobs) the live-accuracy buffer let go unscored, by "
+            "reason: queue_full, per_agent_limit, agent_limit, expired, clock_reset, unobserved, error.", ("reason",))
+        self.shadow_agents = Counter(r, "shadow_predicted_agents_total", "Agents the shadow model predicted.")
+        self.shadow_skipped = Counter(r, "shadow_skipped_total", "Sampled requests the shadow model did not run, by "
+                                      "reason: queue_full, spec_mismatch, error.", ("reason",))
+        self.shadow_model_info = Gauge(r, "shadow_model_info", "The shadow model (value 1), when one is loaded.",
+                                       ("name", "version", "sha256"))
 
     def render(self) -> str:
         return prom.generate_latest(self.registry).decode("utf-8")

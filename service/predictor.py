@@ -36,6 +36,7 @@ import numpy as np
 import numpy.typing as npt
 
 from service import response
+from service.accuracy import AccuracyConfig, AccuracyTracker, Job, PredictionBatch, offline_figures
 from service.batching import BatchOutput, MicroBatcher, Ticket
 from service.decode import Decoded, decode
 from service.drive_side import mirror_rasters_inplace, mirror_states, needs_mirror
@@ -48,6 +49,7 @@ from service.raster import RasterSpec, prepare_site, rasterize_batch
 from service.render import draw_modes, encode_png
 from service.schemas import PredictRequest
 from service.settings import Settings
+from service.shadow import ShadowJob, ShadowRunner
 
 log = logging.getLogger(__name__)
 
@@ -97,13 +99,26 @@ class Resources:
 
     model: LoadedModel
     sites: dict[str, SiteMap]
+    shadow: LoadedModel | None = None  # MMP_SHADOW_MODEL_PATH's model
+    shadow_error: str | None = None  # why MMP_SHADOW_MODEL_PATH did not load (the service serves without a shadow)
 
 
 def load_resources(settings: Settings) -> Resources:
-    """Load the model and every map; raises :class:`service.model.ModelError` / :class:`service.maps.MapError`."""
+    """Load the model and every map; raises :class:`service.model.ModelError` / :class:`service.maps.MapError`.
+
+    A shadow model that does not load is logged and reported (``GET /v1/model``), never fatal: a candidate must not
+    stop the serving model."""
     model = load_model(settings.model_path, intra_op_threads=settings.ort_intra_op_threads)
     sites = load_maps_dir(settings.maps_dir)
-    return Resources(model=model, sites=sites)
+    shadow, shadow_error = None, None
+    if settings.shadow_model_path is not None:
+        try:
+            shadow = load_model(settings.shadow_model_path, intra_op_threads=settings.ort_intra_op_threads)
+        except (ModelError, OSError) as exc:
+            shadow_error = str(exc)
+            log.error("shadow model not loaded; serving without a shadow",
+                      extra={"path": str(settings.shadow_model_path), "error": shadow_error})
+    return Resources(model=model, sites=sites, shadow=shadow, shadow_error=shadow_error)
 
 
 def model_ref(model: LoadedModel) -> dict[str, Any]:
@@ -126,6 +141,7 @@ class Generation:
     model_ref: dict[str, Any]
     number: int = 1
     inflight: int = 0  # requests that picked this generation and have not finished inference (event loop only)
+    shadow_mismatch: str | None = None  # why the shadow model cannot take this model's prepared inputs
 
 
 @dataclass
@@ -158,9 +174,21 @@ class Predictor:
         self.state: Lifecycle = "warming_up"
         self._draining: list[Generation] = []  # previous generations still finishing their requests
         self._retiring: set[asyncio.Task[None]] = set()
+        self.tracker: AccuracyTracker | None = None
+        if settings.accuracy_enabled:
+            self.tracker = AccuracyTracker(AccuracyConfig(
+                max_agents=settings.accuracy_max_agents, per_agent=settings.accuracy_per_agent,
+                min_interval_s=settings.accuracy_min_interval_s, ttl_s=settings.accuracy_ttl_s,
+                window=settings.accuracy_window, max_gap_s=settings.accuracy_max_gap_s), metrics, start=False)
+        self.shadow: ShadowRunner | None = None
+        self.shadow_error = resources.shadow_error
+        if resources.shadow is not None:
+            self.shadow = ShadowRunner(resources.shadow, self.tracker, metrics, sample_rate=settings.shadow_sample_rate,
+                                       max_queue_agents=settings.shadow_max_queue_agents)
         self.gen = self._generation(resources.model, 1)
         self.executor = ThreadPoolExecutor(max_workers=settings.prepare_threads, thread_name_prefix="mmp-prep")
         self._set_model_info(None, self.gen)
+        self._track_models()
         metrics.sites.set(len(self.sites))
 
     # ---- the active generation (read ``self.gen`` once where one request needs several of these)
@@ -197,7 +225,44 @@ class Predictor:
             name="mmp-infer" if number == 1 else f"mmp-infer-{number}",
             backlog=backlog,
         )
-        return Generation(model=model, spec=model.spec, batcher=batcher, model_ref=model_ref(model), number=number)
+        mismatch = self.shadow.mismatch(model.spec, model.metadata.drive_side) if self.shadow is not None else None
+        if mismatch is not None:
+            log.warning("the shadow model cannot run beside this model", extra={"reason": mismatch})
+        return Generation(model=model, spec=model.spec, batcher=batcher, model_ref=model_ref(model), number=number,
+                          shadow_mismatch=mismatch)
+
+    def _track_models(self) -> None:
+        """Tell the live-accuracy tracker which files serve and their offline figures (at start and after a swap)."""
+        if self.tracker is None:
+            return
+        shas = [self.gen.model.sha256]
+        for m in (self.gen.model, self.shadow.model if self.shadow is not None else None):
+            if m is not None:
+                self.tracker.set_offline(m.sha256, offline_figures(m.metadata.evaluation, m.metadata.modes))
+                shas.append(m.sha256)
+        self.tracker.retain_models(shas)
+
+    def model_shas(self) -> dict[str, str]:
+        """Model role → the sha256 of the file serving in it."""
+        out = {"active": self.gen.model.sha256}
+        if self.shadow is not None:
+            out["shadow"] = self.shadow.model.sha256
+        return out
+
+    def accuracy(self) -> dict[str, Any]:
+        """``GET /v1/accuracy``'s body."""
+        if self.tracker is None:
+            return {"enabled": False, "sites": []}
+        return {"enabled": True, **self.tracker.snapshot(self.model_shas(), list(self.sites))}
+
+    def shadow_description(self) -> dict[str, Any] | None:
+        """``GET /v1/model``'s ``shadow`` member: none configured → None."""
+        if self.shadow is not None:
+            gen = self.gen
+            return self.shadow.describe(gen.spec, gen.model.metadata.drive_side)
+        if self.shadow_error is not None:
+            return {"status": "failed", "reason": self.shadow_error}
+        return None
 
     def _set_model_info(self, old: Generation | None, new: Generation) -> None:
         """``mmp_model_info``: value 1 for the active model only."""
@@ -240,6 +305,7 @@ class Predictor:
         self._draining.append(old)
         self.gen = gen
         self._set_model_info(old, gen)
+        self._track_models()
         if self.state == "failed":  # a warm-up failure is cured by a model that warmed up
             self.state = "ready"
         task = asyncio.get_running_loop().create_task(self._retire(old))
@@ -285,9 +351,15 @@ class Predictor:
             prepare_site(site, gen.spec)
         sizes = (1, self.settings.max_batch_agents) if self.settings.max_batch_agents > 1 else (1,)
         gen.model.warmup(self.settings.warmup_runs, sizes)
+        if self.shadow is not None and gen.number == 1:
+            self.shadow.model.warmup(self.settings.warmup_runs, sizes)
 
     def start(self) -> None:
         self.gen.batcher.start()
+        if self.tracker is not None:
+            self.tracker.start()
+        if self.shadow is not None:
+            self.shadow.start()
 
     def mark_ready(self) -> None:
         if self.state == "warming_up":
@@ -301,6 +373,10 @@ class Predictor:
         self.state = "stopped"
         for gen in [self.gen, *self._draining]:
             gen.batcher.stop()
+        if self.shadow is not None:
+            self.shadow.stop()
+        if self.tracker is not None:
+            self.tracker.stop()
         self.executor.shutdown(wait=True, cancel_futures=True)
 
     def readiness(self) -> tuple[bool, str | None]:
@@ -519,7 +595,29 @@ class Predictor:
         for w in prepared.warnings:
             for item in w:
                 self.metrics.warnings.inc(code=item["code"])
+        self._after_answer(prepared, dec)
         return body
+
+    def _after_answer(self, prepared: Prepared, dec: Decoded) -> None:
+        """Hand the answer to live accuracy and, sampled, the prepared inputs to the shadow model: queue puts only,
+        the work runs on their own threads (:mod:`service.accuracy`, :mod:`service.shadow`)."""
+        tracker, shadow = self.tracker, self.shadow
+        if tracker is None and shadow is None:
+            return
+        req = prepared.request
+        vtypes: list[str] = [a.vehicle_type or "unspecified" for a in req.agents]
+        t0 = prepared.intake.t_newest
+        gen = prepared.gen
+        if tracker is not None:
+            tracker.submit(Job(prepared.site, prepared.agent_ids, vtypes, prepared.intake.observed, [PredictionBatch(
+                "active", gen.model.sha256, t0, gen.model.metadata.step_s, dec.site_paths, dec.probability)]))
+        if shadow is not None and shadow.sampled():
+            if gen.shadow_mismatch is not None:
+                self.metrics.shadow_skipped.inc(reason="spec_mismatch")
+                return
+            shadow.offer(ShadowJob(prepared.site, prepared.agent_ids, vtypes, prepared.rasters, prepared.states,
+                                   prepared.poses, [size[0] for size in prepared.intake.sizes_m], prepared.mirrored,
+                                   req.filter_non_drivable, t0))
 
     def _serialize(self, prepared: Prepared, dec: Decoded) -> bytes:
         gen = prepared.gen

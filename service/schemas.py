@@ -291,6 +291,63 @@ class ModelDescription(ModelMetadata):
     sha256: str = Field(description="SHA-256 of the file, hex.")
     size_bytes: int = Field(description="File size, bytes.")
     runtime: RuntimeInfo
+    shadow: "ShadowDescription | None" = Field(
+        default=None, description="The shadow model (MMP_SHADOW_MODEL_PATH), when one is configured.")
+
+
+class ShadowDescription(BaseModel):
+    """The candidate run beside the serving model, off the response path (docs/your-mine.md)."""
+
+    status: Literal["running", "not_run", "failed"] = Field(
+        description="'running'; 'not_run': it loaded but cannot take the serving model's inputs; 'failed': it did not "
+        "load.")
+    reason: str | None = Field(default=None, description="Why it is not running.")
+    file: str | None = Field(default=None, description="File name.")
+    sha256: str | None = Field(default=None, description="SHA-256 of the file, hex.")
+    name: str | None = None
+    version: str | None = None
+    sample_rate: float | None = Field(default=None, description="Share of /predict requests it also predicts.")
+    predicted_agents: int | None = Field(default=None, description="Agents it has predicted since start-up.")
+
+
+class AccuracyFigures(BaseModel):
+    """Accuracy figures of one model at one site; null where nothing has been measured."""
+
+    minADE_m: float | None = Field(description="Mean over predictions of the best mode's ADE over the observed "
+                                   "steps, metres.")
+    minFDE_m: float | None = Field(description="Mean best-mode error at the final predicted time, metres.")
+    miss_rate: float | None = Field(description="Share of predictions whose best mode ends more than 2 m off.")
+    top1_ADE_m: float | None = Field(description="Mean ADE of the most probable mode, metres.")
+
+
+class SiteAccuracy(BaseModel):
+    site_id: str
+    model_sha256: str | None = Field(description="The file these figures are for.")
+    scored_predictions: int = Field(description="Predictions scored since start-up (or since the file began serving).")
+    window_predictions: int = Field(description="Scored predictions in the rolling window the live figures cover.")
+    live: AccuracyFigures = Field(description="Rolling figures over the last MMP_ACCURACY_WINDOW scored predictions.")
+    offline: AccuracyFigures = Field(description="The model's own figures from its metadata: the mine's held-out "
+                                     "set when it was adapted (model_export.adapt), else the generated test split.")
+    drift_ratio: float | None = Field(description="live minADE / offline minADE (set once 20 predictions are scored).")
+    shadow: "SiteAccuracy | None" = Field(default=None, description="The same for the shadow model, when one runs.")
+
+
+class AccuracyBuffer(BaseModel):
+    agents: int = Field(description="Agents (site, agent_id) held.")
+    max_agents: int = Field(description="MMP_ACCURACY_MAX_AGENTS.")
+    bytes: int = Field(description="Estimated memory held, bytes.")
+    per_agent: int = Field(description="MMP_ACCURACY_PER_AGENT.")
+    min_interval_s: float = Field(description="MMP_ACCURACY_MIN_INTERVAL_S, s.")
+    ttl_s: float = Field(description="MMP_ACCURACY_TTL_S, s.")
+
+
+class AccuracyResponse(BaseModel):
+    """``GET /v1/accuracy``: how good the answers have been, measured against where each vehicle went next."""
+
+    enabled: bool = Field(description="MMP_ACCURACY_ENABLED.")
+    sites: list[SiteAccuracy]
+    window: int | None = Field(default=None, description="MMP_ACCURACY_WINDOW.")
+    buffer: AccuracyBuffer | None = None
 
 
 # ----------------------------------------------------------------------------- map file: service/mapfile.py

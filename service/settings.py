@@ -118,6 +118,55 @@ class Settings(BaseSettings):
         "refused with 409 and the loaded maps keep serving).",
     )
 
+    # ---- live accuracy (service/accuracy.py; docs/operations.md §Live accuracy)
+    accuracy_enabled: bool = Field(
+        default=True,
+        description="Score every answered prediction against where the vehicle went next (later requests for the "
+        "same agent_id), off the response path; GET /v1/accuracy and the mmp_live_* metrics report it.",
+    )
+    accuracy_max_agents: int = Field(
+        default=5000, ge=1, le=1_000_000,
+        description="Most agents (site, agent_id) the live-accuracy buffer holds; the least recently seen is "
+        "dropped first.",
+    )
+    accuracy_per_agent: int = Field(
+        default=4, ge=1, le=64, description="Most predictions kept per agent and model while they wait to be scored.",
+    )
+    accuracy_min_interval_s: float = Field(
+        default=2.0, ge=0.0, le=600.0,
+        description="A new prediction of an agent is kept for scoring only this long (in the vehicle's own time, "
+        "newest state to newest state) after the last one kept, s. With the default 4 per agent, 2 s spacing covers "
+        "a 6 s horizon at any request rate.",
+    )
+    accuracy_ttl_s: float = Field(
+        default=60.0, gt=0.0, le=86_400.0,
+        description="An agent not seen in a request for this long (wall clock) is dropped from the buffer, s.",
+    )
+    accuracy_window: int = Field(
+        default=1000, ge=1, le=1_000_000,
+        description="Scored predictions per site and model in the rolling live figures and the drift ratio.",
+    )
+    accuracy_max_gap_s: float = Field(
+        default=2.0, gt=0.0, le=60.0,
+        description="A predicted time is scored only between two observed states at most this far apart, s.",
+    )
+
+    # ---- shadow model (docs/your-mine.md)
+    shadow_model_path: Path | None = Field(
+        default=None,
+        description="A candidate ONNX model run on the same prepared inputs as the serving one, off the response path, "
+        "and scored live beside it (GET /v1/accuracy 'shadow'). Its raster spec and drive side must equal the serving "
+        "model's. Unset: no shadow.",
+    )
+    shadow_sample_rate: float = Field(
+        default=0.25, ge=0.0, le=1.0,
+        description="Share of /predict requests the shadow model also predicts (drawn at random per request).",
+    )
+    shadow_max_queue_agents: int = Field(
+        default=256, ge=1, le=100_000,
+        description="Agents waiting for the shadow model; a sampled request beyond this is skipped (counted).",
+    )
+
     # ---- lifecycle
     warmup_runs: int = Field(
         default=3, ge=0, le=1000, description="Warm-up inferences (at batch 1 and at the max batch) before readiness."

@@ -211,3 +211,36 @@ def test_image_requirements_pin_every_serving_dependency() -> None:
         assert key in pins, f"{req.name} missing from deploy/docker/requirements.txt"
         assert req.specifier.contains(pins[key]), f"{req.name}=={pins[key]} does not satisfy {req.specifier}"
     assert "torch" not in pins and "onnx" not in pins
+
+
+def test_prometheus_alert_rules_name_real_metrics_and_labels() -> None:
+    """deploy/prometheus/alerts.yml: valid rule groups whose expressions use only families and labels the service
+    exports (no promtool here: the names are checked against ServiceMetrics' own exposition)."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from service.metrics import ServiceMetrics
+
+    m = ServiceMetrics()
+    live = {"site": "s", "vehicle_type": "pickup", "model": "active"}
+    m.live_scored.inc(**live)
+    m.live_misses.inc(**live)
+    m.live_offroad.inc(**live)
+    m.accuracy_drift.set(1.0, site="s", model="active")
+    m.accuracy_dropped.inc(reason="queue_full")
+    labels: dict[str, set[str]] = {}
+    for fam in text_string_to_metric_families(m.render()):
+        for s in fam.samples:
+            labels.setdefault(s.name, set()).update(s.labels)
+    doc = yaml.safe_load((REPO / "deploy" / "prometheus" / "alerts.yml").read_text())
+    rules = [r for g in doc["groups"] for r in g["rules"]]
+    assert {r["alert"] for r in rules} >= {"MmpAccuracyDrift"}
+    for r in rules:
+        assert set(r) <= {"alert", "expr", "for", "labels", "annotations"}, r["alert"]
+        expr = r["expr"]
+        for name, selector in re.findall(r"(mmp_\w+)(\{[^}]*\})?", expr):
+            assert name in labels, (r["alert"], name)
+            used = set(re.findall(r"(\w+)\s*=~?", selector))
+            assert used <= labels[name], (r["alert"], name, used)
+        for by in re.findall(r"by \(([^)]*)\)", expr):
+            assert {b.strip() for b in by.split(",")} <= set().union(*labels.values()), (r["alert"], by)
+        assert re.fullmatch(r"\d+[smh]", r["for"]), r["alert"]

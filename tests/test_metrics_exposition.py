@@ -11,6 +11,7 @@ from service.metrics import CONTENT_TYPE, ServiceMetrics
 LATENCY = (0.00025, 0.0005, 0.00075, 0.001, 0.0015, 0.002, 0.003, 0.004, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03,
            0.05, 0.075, 0.1, 0.15, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, math.inf)
 COUNTS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, math.inf)
+DISTANCES = (0.1, 0.25, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 32.0, math.inf)
 
 #: family -> (type, label names, bucket upper bounds). Counter samples are "<family>_total".
 GOLDEN: dict[str, tuple[str, set[str], tuple[float, ...]]] = {
@@ -34,6 +35,18 @@ GOLDEN: dict[str, tuple[str, set[str], tuple[float, ...]]] = {
     "mmp_map_reloads": ("counter", {"result"}, ()),
     "mmp_model_reloads": ("counter", {"result"}, ()),
     "mmp_transport_refused": ("counter", {"reason"}, ()),
+    "mmp_live_scored_predictions": ("counter", {"site", "vehicle_type", "model"}, ()),
+    "mmp_live_ade_meters": ("histogram", {"site", "vehicle_type", "model", "mode"}, DISTANCES),
+    "mmp_live_displacement_meters": ("histogram", {"site", "vehicle_type", "model", "horizon_s", "mode"}, DISTANCES),
+    "mmp_live_misses": ("counter", {"site", "vehicle_type", "model"}, ()),
+    "mmp_live_offroad_paths": ("counter", {"site", "vehicle_type", "model"}, ()),
+    "mmp_accuracy_drift_ratio": ("gauge", {"site", "model"}, ()),
+    "mmp_accuracy_buffer_agents": ("gauge", set(), ()),
+    "mmp_accuracy_buffer_bytes": ("gauge", set(), ()),
+    "mmp_accuracy_dropped": ("counter", {"reason"}, ()),
+    "mmp_shadow_predicted_agents": ("counter", set(), ()),
+    "mmp_shadow_skipped": ("counter", {"reason"}, ()),
+    "mmp_shadow_model_info": ("gauge", {"name", "version", "sha256"}, ()),
 }
 SUFFIXES = {"counter": {"_total"}, "gauge": {""}, "histogram": {"_bucket", "_sum", "_count"}}
 
@@ -60,6 +73,19 @@ def _record_one_of_each(m: ServiceMetrics) -> None:
     m.map_reloads.inc(result="ok")
     m.model_reloads.inc(result="ok")
     m.transport_refused.inc(reason="header_timeout")
+    live = {"site": "pit-1", "vehicle_type": "pickup", "model": "active"}
+    m.live_scored.inc(**live)
+    m.live_ade.observe(0.7, mode="best", **live)
+    m.live_displacement.observe(1.2, horizon_s="6", mode="top", **live)
+    m.live_misses.inc(**live)
+    m.live_offroad.inc(**live)
+    m.accuracy_drift.set(1.3, site="pit-1", model="active")
+    m.accuracy_agents.set(10)
+    m.accuracy_bytes.set(20_000)
+    m.accuracy_dropped.inc(reason="expired")
+    m.shadow_agents.inc()
+    m.shadow_skipped.inc(reason="queue_full")
+    m.shadow_model_info.set(1, name="cand", version="3", sha256="cd" * 32)
 
 
 def test_exposition_matches_the_golden_families() -> None:
@@ -99,7 +125,7 @@ def test_instances_do_not_share_state() -> None:
     a.latency.observe(0.5, route="/predict", method="POST")
     a.ready.set(1)
     text_b = b.render()
-    assert "queue_full" not in text_b and 'route="/predict"' not in text_b
+    assert 'reason="queue_full"' not in text_b and 'route="/predict"' not in text_b
     assert 'mmp_shed_requests_total{reason="queue_full"} 1' in a.render()
     ready_b = next(f for f in text_string_to_metric_families(text_b) if f.name == "mmp_ready")
     assert [s.value for s in ready_b.samples] == [0]

@@ -9,7 +9,15 @@ from service.api.auth import require_admin
 from service.api.deps import PredictorDep, app_state, get_predictor, require_json
 from service.api.openapi import ERROR_401, ERROR_503, PREDICT_ERRORS, REQUEST_BODY
 from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
-from service.schemas import ErrorResponse, LiveResponse, ModelDescription, PredictResponse, ReadyResponse, SitesResponse
+from service.schemas import (
+    AccuracyResponse,
+    ErrorResponse,
+    LiveResponse,
+    ModelDescription,
+    PredictResponse,
+    ReadyResponse,
+    SitesResponse,
+)
 
 
 def add_routes(app: FastAPI) -> None:
@@ -86,7 +94,19 @@ def add_routes(app: FastAPI) -> None:
         summary="The model's metadata, file hash and evaluation figures", responses={503: ERROR_503},
     )
     async def model(predictor: PredictorDep) -> JSONResponse:
-        return JSONResponse(predictor.model.describe())
+        doc = predictor.model.describe()
+        doc["shadow"] = predictor.shadow_description()
+        return JSONResponse(doc)
+
+    @app.get(
+        "/v1/accuracy", response_model=AccuracyResponse, tags=["model"], responses={503: ERROR_503},
+        summary="Live accuracy per site: answered predictions scored against where each vehicle went next",
+    )
+    async def accuracy(predictor: PredictorDep) -> JSONResponse:
+        """A prediction is scored once a later request carries the same agent at (or after) its final predicted time;
+        ADE is over the predicted times that were observed. Rolling live figures sit beside the model's offline
+        figures from its metadata; `drift_ratio` = live minADE / offline minADE (also `mmp_accuracy_drift_ratio`)."""
+        return JSONResponse(predictor.accuracy())
 
     @app.get("/v1/sites", response_model=SitesResponse, tags=["model"], summary="Loaded sites", responses={503: ERROR_503})
     async def sites(predictor: PredictorDep) -> JSONResponse:
