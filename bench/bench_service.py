@@ -178,11 +178,19 @@ class RawClient:
         self.sock.close()
 
 
-def client(url: str, maps: Path, seconds: float, connections: int, requests: str) -> dict[str, Any]:
+def _advanced(agent: dict[str, Any], dt_s: float) -> dict[str, Any]:
+    return {**agent, "history": [{**s, "t": s["t"] + dt_s} for s in agent["history"]]}
+
+
+def client(url: str, maps: Path, seconds: float, connections: int, requests: str,
+           advance_s: float = 0.5) -> dict[str, Any]:
     import httpx
 
     site_id, agents = workload(maps, requests)
-    singles = [_body(site_id, [a]) for a in agents]  # 1-agent requests cycle through the agents
+    # 1-agent requests cycle through the agents; each cycle's histories are ``advance_s`` later than the last one's, so
+    # the service sees every agent move on in time and live accuracy does its whole work (0: identical bodies)
+    cycles = (3000 // len(agents) + 1) if advance_s > 0 else 1
+    singles = [_body(site_id, [_advanced(a, c * advance_s)]) for c in range(cycles) for a in agents]
     b32s = [_body(site_id, agents[i:i + 32]) for i in range(0, len(agents) - 31, 32)]
     b32 = b32s[0]
     headers = {"content-type": "application/json"}
@@ -214,7 +222,8 @@ def client(url: str, maps: Path, seconds: float, connections: int, requests: str
         c = RawClient(host, int(port))
         raws = [c.request_bytes("/predict", b) for b in bodies]
         try:
-            for raw in raws:  # warm-up, and the share of drivable modes in the answers
+            warm = min(len(raws), len(agents))
+            for raw in raws[:warm]:  # warm-up (one cycle), and the share of drivable modes in the answers
                 status, data = c.send(raw)
                 if status != 200:
                     raise RuntimeError(f"POST /predict answered {status}: {data[:200]!r}")
@@ -222,7 +231,7 @@ def client(url: str, maps: Path, seconds: float, connections: int, requests: str
             lat: list[float] = []
             t_end = time.perf_counter() + seconds
             while len(lat) < max_n and time.perf_counter() < t_end:
-                raw = raws[len(lat) % len(raws)]
+                raw = raws[(warm + len(lat)) % len(raws)]
                 t0 = time.perf_counter()
                 status, data = c.send(raw)
                 lat.append(time.perf_counter() - t0)
@@ -296,6 +305,11 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads, bare and in the service")
     ap.add_argument("--seconds", type=float, default=5.0, help="time bound of each measurement")
     ap.add_argument("--connections", type=int, default=4, help="concurrent connections at saturation")
+    ap.add_argument("--advance-s", type=float, default=0.5,
+                    help="1-agent workload: each cycle through the agents is this many seconds later, so the service "
+                    "sees them move on (live accuracy scores them); 0 replays identical bodies")
+    ap.add_argument("--server-env", action="append", default=[], metavar="MMP_X=VALUE",
+                    help="extra environment of the server (repeatable), e.g. MMP_ACCURACY_ENABLED=false for an A/B run")
     ap.add_argument("--client-cpu", type=int, default=-1,
                     help="pin the client process to this CPU (default -1: not pinned)")
     ap.add_argument("--requests", default=str(DEFAULT_REQUESTS),
@@ -309,7 +323,8 @@ def main() -> int:
     if args.client:
         if args.client_cpu >= 0 and hasattr(os, "sched_setaffinity"):
             os.sched_setaffinity(0, {args.client_cpu})
-        print(json.dumps(client(args.client, args.maps, args.seconds, args.connections, args.requests)))
+        print(json.dumps(client(args.client, args.maps, args.seconds, args.connections, args.requests,
+                                args.advance_s)))
         return 0
     if not args.model.is_file():
         print(f"error: model file not found: {args.model}", file=sys.stderr)
@@ -361,6 +376,9 @@ def run_service(args: argparse.Namespace) -> dict[str, Any] | None:
     env = dict(os.environ, MMP_MODEL_PATH=str(args.model), MMP_MAPS_DIR=str(args.maps), MMP_HOST="127.0.0.1",
                MMP_PORT=str(port), MMP_ORT_INTRA_OP_THREADS=str(args.threads), MMP_ACCESS_LOG="false",
                MMP_LOG_LEVEL="warning", MMP_DRAIN_DELAY_S="0")
+    for item in args.server_env:
+        key, _, value = item.partition("=")
+        env[key] = value
     server = subprocess.Popen([sys.executable, "-m", "service"], cwd=str(REPO), env=env)
     url = f"http://127.0.0.1:{port}"
     try:
@@ -380,7 +398,8 @@ def run_service(args: argparse.Namespace) -> dict[str, Any] | None:
             time.sleep(0.2)
         out = subprocess.run(
             [sys.executable, __file__, "--client", url, "--maps", str(args.maps), "--seconds", str(args.seconds),
-             "--connections", str(args.connections), "--requests", args.requests, "--client-cpu", str(args.client_cpu)],
+             "--connections", str(args.connections), "--requests", args.requests, "--client-cpu", str(args.client_cpu),
+             "--advance-s", str(args.advance_s)],
             check=True, capture_output=True, text=True, timeout=20 * args.seconds + 120,
         )
         result: dict[str, Any] = json.loads(out.stdout)
