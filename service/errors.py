@@ -25,6 +25,16 @@ class UnknownSite(LookupError):
         super().__init__(f"unknown site_id {site_id!r}; loaded sites: {loaded}")
 
 
+class MapVersionMismatch(LookupError):
+    """The request names a map version the service does not hold for the site (→ 409)."""
+
+    def __init__(self, site_id: str, wanted: str, held: dict[str, Any]) -> None:
+        self.held = held
+        version = f", version {held['version']!r}" if held.get("version") else ""
+        super().__init__(f"map_version {wanted!r} does not match the map of site {site_id!r} the service holds "
+                         f"(sha256 {held['sha256']!r}{version}); fetch GET /v1/sites, or reload the maps")
+
+
 class TooLarge(ValueError):
     """The request is bigger than a configured limit (→ 413)."""
 

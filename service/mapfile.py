@@ -59,6 +59,10 @@ class MapSite(BaseModel):
     name: str | None = Field(default=None, description="Display name (defaults to the id).")
     origin: MapOrigin
     drive_side: Literal["right", "left"] = "right"
+    version: str | None = Field(
+        default=None, min_length=1, max_length=100,
+        description="Optional: the mine's own version of this map (e.g. a survey date, '2026-12-17a'). Answers carry "
+        "it beside the file's sha256 (map_version), and a request may name either.")
     style: Literal["road", "pad"] | None = Field(
         default=None, description="Optional, informational: how a generated site was drawn ('road': road-dominated; "
         "'pad': shaped by large loading and dump areas). The service ignores it; dataset splits are stratified by it.")

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import hashlib
 import json
 import logging
 import math
@@ -114,6 +115,8 @@ class SiteMap:
     bounds_m: tuple[float, float, float, float]  # min_x, min_y, max_x, max_y of the drivable area
     bitmap: Bitmap
     source: str = ""
+    file_sha256: str = ""  # SHA-256 of the map file's bytes, hex
+    version: str | None = None  # the file's optional site.version
     warnings: list[str] = field(default_factory=list)
     repairs: list[MapRepair] = field(default_factory=list)
     # seconds per loading stage (read, json, validate, union, bitmap, tiles), for logs and bench/bench_maps.py
@@ -165,10 +168,20 @@ class SiteMap:
         x0, y0, x1, y1 = self.bounds_m
         return (x0 - margin_m) <= x_m <= (x1 + margin_m) and (y0 - margin_m) <= y_m <= (y1 + margin_m)
 
+    @property
+    def map_version(self) -> dict[str, Any]:
+        """What every answer and ``GET /v1/sites`` say about the map used: the file's sha256 and its own version."""
+        return {"sha256": self.file_sha256, "version": self.version}
+
+    def matches_version(self, wanted: str) -> bool:
+        """Whether a request's ``map_version`` names this map: its file's sha256 (hex, any case) or its version."""
+        return wanted.lower() == self.file_sha256 or (self.version is not None and wanted == self.version)
+
     def summary(self) -> dict[str, Any]:
         """What ``GET /v1/sites`` shows."""
         return {
             "id": self.site_id,
+            "map_version": self.map_version,
             "name": self.name,
             "origin": {"lon": self.origin_lon_deg, "lat": self.origin_lat_deg},
             "drive_side": self.drive_side,
@@ -441,8 +454,12 @@ def parse_site_map(
     *,
     bitmap_pixel_size_m: float = DEFAULT_BITMAP_PIXEL_SIZE_M,
     repair: bool = True,
+    file_sha256: str | None = None,
 ) -> SiteMap:
-    """Validate a parsed GeoJSON document and build the :class:`SiteMap`. Raises :class:`MapError`."""
+    """Validate a parsed GeoJSON document and build the :class:`SiteMap`. Raises :class:`MapError`.
+
+    ``file_sha256``: the hash of the file the document was read from (:func:`load_site_map` passes it); a document
+    built in memory gets the hash of its canonical JSON text (sorted keys, compact)."""
     if not isinstance(doc, dict):
         raise _err(source, "document", f"top level must be a JSON object, got {type(doc).__name__}")
     env = _envelope(MapEnvelope, doc, source, None)
@@ -485,6 +502,9 @@ def parse_site_map(
         bounds_m=(float(bx0), float(by0), float(bx1), float(by1)),
         bitmap=bm,
         source=source,
+        file_sha256=file_sha256 if file_sha256 is not None else hashlib.sha256(
+            json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest(),
+        version=env.site.version,
         warnings=warnings,
         repairs=repairs,
         load_timings_s={"validate": t1 - t0, "union": t2 - t1, "bitmap": t3 - t2},
@@ -570,7 +590,10 @@ def load_site_map(path: str | Path, **kwargs: Any) -> SiteMap:
     p = Path(path)
     t0 = time.perf_counter()
     try:
-        text = p.read_text(encoding="utf-8")  # one 30 MB str: ~15 ms with the GIL (allocation), unavoidable
+        raw = p.read_bytes()
+        sha = hashlib.sha256(raw).hexdigest()  # the map's version (hashlib frees the GIL on large buffers)
+        text = raw.decode("utf-8")  # one 30 MB str: ~15 ms with the GIL (allocation), unavoidable
+        del raw
     except OSError as exc:
         raise MapError(f"{p}: cannot read: {exc.strerror or exc}") from exc
     except UnicodeDecodeError as exc:
@@ -585,7 +608,7 @@ def load_site_map(path: str | Path, **kwargs: Any) -> SiteMap:
         del text
         t2 = time.perf_counter()
         try:
-            sm = parse_site_map(doc, str(p), **kwargs)
+            sm = parse_site_map(doc, str(p), file_sha256=sha, **kwargs)
             with _short_switch_interval():
                 _free_gradually(doc)
         finally:
@@ -622,6 +645,7 @@ def _payload(sm: SiteMap) -> dict[str, Any]:
     return {
         "site_id": sm.site_id, "name": sm.name, "origin_lon_deg": sm.origin_lon_deg, "origin_lat_deg": sm.origin_lat_deg,
         "drive_side": sm.drive_side, "bounds_m": sm.bounds_m, "source": sm.source, "warnings": sm.warnings,
+        "file_sha256": sm.file_sha256, "version": sm.version,
         "repairs": [dataclasses.asdict(r) for r in sm.repairs], "load_timings_s": sm.load_timings_s,
         "drivable_wkb": shapely.to_wkb(sm.drivable),
         "tiles_wkb": shapely.to_wkb(np.array(sm._tiles, dtype=object)).tolist() if sm._tiles else [],
@@ -640,6 +664,7 @@ def _from_payload(p: dict[str, Any]) -> SiteMap:
         site_id=p["site_id"], name=p["name"], origin_lon_deg=p["origin_lon_deg"], origin_lat_deg=p["origin_lat_deg"],
         drive_side=p["drive_side"], projection=SiteProjection(p["origin_lon_deg"], p["origin_lat_deg"]),
         drivable=drivable, bounds_m=tuple(p["bounds_m"]), bitmap=bitmap, source=p["source"], warnings=p["warnings"],
+        file_sha256=p["file_sha256"], version=p["version"],
         repairs=[MapRepair(**r) for r in p["repairs"]], load_timings_s=p["load_timings_s"],
         _tiles=tiles, _tile_tree=STRtree(tiles) if tiles else None,
     )

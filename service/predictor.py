@@ -40,7 +40,7 @@ from service.accuracy import AccuracyConfig, AccuracyTracker, Job, PredictionBat
 from service.batching import BatchOutput, MicroBatcher, Ticket
 from service.decode import Decoded, decode
 from service.drive_side import mirror_rasters_inplace, mirror_states, needs_mirror
-from service.errors import RequestInvalid, TooLarge, Unavailable, UnknownSite
+from service.errors import MapVersionMismatch, RequestInvalid, TooLarge, Unavailable, UnknownSite
 from service.intake import Intake, entry, intake, parse_request, precheck_request
 from service.maps import SiteMap, load_maps_dir
 from service.metrics import ServiceMetrics
@@ -492,7 +492,10 @@ class Predictor:
                            "(MMP_MAX_AGENTS_PER_REQUEST)")
         if single and n != 1:
             raise RequestInvalid([entry(["body", "agents"], f"POST /v1/render takes exactly one agent, got {n}", "too_long")])
-        return self._site(req.site_id)
+        site = self._site(req.site_id)
+        if req.map_version is not None and not site.matches_version(req.map_version):
+            raise MapVersionMismatch(site.site_id, req.map_version, site.map_version)
+        return site
 
     def _prepare(self, gen: Generation, req: PredictRequest | bytes, single: bool, t0: float,
                  early: Ticket | None = None, site: SiteMap | None = None) -> tuple[Prepared, Ticket]:

@@ -50,7 +50,8 @@ def answer(site: SiteMap, frame: str, model_ref: dict[str, Any], agent_ids: list
             for m in order[i]
         ]
         predictions.append({"agent_id": agent_id, "modes": modes, "warnings": warnings[i]})
-    return {"site_id": site.site_id, "frame": frame, "model": model_ref, "predictions": predictions}
+    return {"site_id": site.site_id, "map_version": site.map_version, "frame": frame, "model": model_ref,
+            "predictions": predictions}
 
 
 def to_bytes(doc: dict[str, Any]) -> bytes:

@@ -140,6 +140,10 @@ class PredictRequest(BaseModel):
     frame: Frame = Field(default="local", description="'local': positions are site-frame x/y metres; 'wgs84': lon/lat degrees. Answers use the same frame.")
     filter_non_drivable: bool = Field(default=True, description="Zero the probability of modes whose path crosses non-drivable ground and renormalise the rest."
     )
+    map_version: str | None = Field(
+        default=None, min_length=1, max_length=100,
+        description="Optional: the map the client works with, as GET /v1/sites lists it: the file's sha256 (hex) or "
+        "the file's own site.version. 409 when the service holds another version of the site's map.")
     agents: list[Agent] = Field(
         min_length=1, description="Vehicles to predict, at most MMP_MAX_AGENTS_PER_REQUEST (default 256; 413 above). /v1/render takes exactly one."
     )
@@ -201,10 +205,18 @@ class AgentPrediction(BaseModel):
     warnings: list[PredictionWarning] = Field(description="Empty when all is well.")
 
 
+class MapVersion(BaseModel):
+    """Which map of a site an answer was computed on."""
+
+    sha256: str = Field(description="SHA-256 of the site's map file as loaded, hex.")
+    version: str | None = Field(description="The file's own site.version, when it has one.")
+
+
 class PredictResponse(BaseModel):
     """Answer of ``POST /predict``: predictions in request order."""
 
     site_id: str = Field(description="The site used.")
+    map_version: MapVersion = Field(description="The map the answer was computed on (mine roads change daily).")
     frame: Frame = Field(description="Frame of the trajectory points (the request's).")
     model: ModelRef
     predictions: list[AgentPrediction]
@@ -234,6 +246,8 @@ class ErrorResponse(BaseModel):
     detail: str = Field(description="What went wrong.")
     reason: str | None = Field(default=None, description="503 only: 'not_ready', 'queue_full' or 'stopping'.")
     loaded_sites: list[str] | None = Field(default=None, description="404 only: the site ids that are loaded.")
+    map_version: MapVersion | None = Field(default=None, description="409 map version mismatch only: the map the "
+                                           "service holds for the site.")
     request_id: str | None = Field(default=None, description="The request's X-Request-ID.")
 
 
@@ -264,6 +278,7 @@ class SiteSummary(BaseModel):
     """One loaded site."""
 
     id: str
+    map_version: MapVersion
     name: str
     origin: Origin
     drive_side: Literal["right", "left"]

@@ -23,6 +23,8 @@ ERROR_401 = {
 PREDICT_ERRORS: dict[int | str, dict[str, Any]] = {
     401: ERROR_401,
     404: {"model": ErrorResponse, "description": "Unknown site_id; `loaded_sites` lists the loaded ones."},
+    409: {"model": ErrorResponse, "description": "The request's `map_version` is not the site's map the service holds "
+          "(`map_version` in the body says which one it holds)."},
     413: {"model": ErrorResponse, "description": "Body over MMP_MAX_BODY_BYTES, or more agents than MMP_MAX_AGENTS_PER_REQUEST."},
     415: {"model": ErrorResponse, "description": "The body is not application/json."},
     422: {"model": ValidationErrorResponse, "description": "Schema or meaning errors, each naming the field path and the problem."},

@@ -9,7 +9,15 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 
 from service.api.deps import UnsupportedMedia, app_state
-from service.errors import Forbidden, ReloadFailed, RequestInvalid, TooLarge, Unavailable, UnknownSite
+from service.errors import (
+    Forbidden,
+    MapVersionMismatch,
+    ReloadFailed,
+    RequestInvalid,
+    TooLarge,
+    Unavailable,
+    UnknownSite,
+)
 
 
 def error_response(status: int, detail: str, request: Request | None = None, **extra: Any) -> JSONResponse:
@@ -28,6 +36,10 @@ def add_exception_handlers(app: FastAPI) -> None:
     async def unknown_site(request: Request, exc: Exception) -> Response:
         assert isinstance(exc, UnknownSite)
         return error_response(404, str(exc), request, loaded_sites=exc.loaded)
+
+    async def map_mismatch(request: Request, exc: Exception) -> Response:
+        assert isinstance(exc, MapVersionMismatch)
+        return error_response(409, str(exc), request, map_version=exc.held)
 
     async def too_large(request: Request, exc: Exception) -> Response:
         return error_response(413, str(exc), request)
@@ -55,7 +67,7 @@ def add_exception_handlers(app: FastAPI) -> None:
 
     handlers: dict[type[Exception], Callable[[Request, Exception], Awaitable[Response]]] = {
         RequestInvalid: invalid, UnknownSite: unknown_site, TooLarge: too_large, UnsupportedMedia: unsupported,
-        Unavailable: unavailable, Forbidden: forbidden, ReloadFailed: reload_failed,
+        Unavailable: unavailable, Forbidden: forbidden, ReloadFailed: reload_failed, MapVersionMismatch: map_mismatch,
     }
     for exc_type, handler in handlers.items():
         app.add_exception_handler(exc_type, handler)
