@@ -11,6 +11,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from service import __version__
+from service.api.docs_pages import add_docs_pages
 from service.api.edge import EdgeMiddleware
 from service.api.openapi import openapi_builder
 from service.api.responses import add_exception_handlers
@@ -75,10 +76,13 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
         "probabilities per vehicle, optionally without futures that cross non-drivable ground. Frames: site frame "
         "metres (+x east, +y north from the site origin) or WGS84 lon/lat; headings radians CCW from east.",
         lifespan=lifespan,
+        docs_url=None,  # served offline by add_docs_pages
+        redoc_url=None,
         openapi_tags=[{"name": "prediction"}, {"name": "model"}, {"name": "operations"}],
     )
     app.state.mmp = state
     add_routes(app)
+    add_docs_pages(app)
     add_exception_handlers(app)
     app.openapi = openapi_builder(app)  # type: ignore[method-assign]
     app.add_middleware(EdgeMiddleware, fastapi_app=app, state=state)
