@@ -173,10 +173,11 @@ def _history_too_long(index: int, states: int, max_states: int) -> dict[str, Any
                  f"has {states} states; at most {max_states} are accepted (MMP_MAX_HISTORY_STATES)", "too_long")
 
 
-def parse_request(body: bytes) -> PredictRequest:
-    """JSON bytes → :class:`PredictRequest`; ``RequestInvalid`` with FastAPI-style entries (NaN/Infinity refused)."""
+def parse_request(body: bytes, schema: type[PredictRequest] = PredictRequest) -> PredictRequest:
+    """JSON bytes → :class:`PredictRequest` (or a subclass: ``POST /v1/conflicts``'s); ``RequestInvalid`` with
+    FastAPI-style entries (NaN/Infinity refused)."""
     try:
-        return PredictRequest.model_validate_json(body)
+        return schema.model_validate_json(body)
     except ValidationError as exc:
         entries = []
         for e in exc.errors(include_url=False)[:MAX_ERRORS]:

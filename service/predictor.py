@@ -38,6 +38,7 @@ import numpy.typing as npt
 from service import response
 from service.accuracy import AccuracyConfig, AccuracyTracker, Job, PredictionBatch, offline_figures
 from service.batching import BatchOutput, MicroBatcher, Ticket
+from service.conflicts import find_conflicts
 from service.decode import Decoded, decode
 from service.drive_side import mirror_rasters_inplace, mirror_states, needs_mirror
 from service.errors import MapVersionMismatch, RequestInvalid, TooLarge, Unavailable, UnknownSite
@@ -47,7 +48,7 @@ from service.metrics import ServiceMetrics
 from service.model import LoadedModel, ModelError, load_model
 from service.raster import RasterSpec, prepare_site, rasterize_batch
 from service.render import draw_modes, encode_png
-from service.schemas import PredictRequest
+from service.schemas import ConflictsRequest, PredictRequest
 from service.settings import Settings
 from service.shadow import ShadowJob, ShadowRunner
 
@@ -58,6 +59,9 @@ INLINE_MAX_BODY_BYTES = 16 * 1024  # bodies up to this size are parsed on the ev
 # (an underestimate: one agent with a 6-state history is ~700 bytes), so requests queued for the
 # preparation threads are bounded by MMP_MAX_QUEUE_AGENTS too instead of piling up unbounded.
 PROVISIONAL_BYTES_PER_AGENT = 4096
+
+#: Which endpoint a request came in on: its schema and its limits (render: one agent).
+Route = Literal["predict", "render", "conflicts"]
 
 Lifecycle = Literal["warming_up", "ready", "draining", "stopped", "failed"]
 
@@ -395,7 +399,7 @@ class Predictor:
 
     async def predict(self, body: bytes, info: dict[str, Any] | None = None) -> bytes:
         """``POST /predict``: JSON body → JSON response bytes."""
-        prepared, out = await self._run(body, info, single=False)
+        prepared, out = await self._run(body, info, "predict")
         if self._inline(prepared):
             return self._finish_predict(prepared, out)
         return await self._in_pool(self._finish_predict, prepared, out)
@@ -407,9 +411,16 @@ class Predictor:
             await asyncio.get_running_loop().run_in_executor(self.executor, release_memory)
         return data
 
+    async def conflicts(self, body: bytes, info: dict[str, Any] | None = None) -> bytes:
+        """``POST /v1/conflicts``: a ``/predict`` body → the pairs that may come within the safety distance."""
+        prepared, out = await self._run(body, info, "conflicts")
+        if self._inline(prepared):
+            return self._finish_conflicts(prepared, out)
+        return await self._in_pool(self._finish_conflicts, prepared, out)
+
     async def render(self, body: bytes, info: dict[str, Any] | None = None) -> bytes:
         """``POST /v1/render``: JSON body with one agent → PNG bytes."""
-        prepared, out = await self._run(body, info, single=True)
+        prepared, out = await self._run(body, info, "render")
         return await self._in_pool(self._finish_render, prepared, out)
 
     def _inline(self, prepared: Prepared) -> bool:
@@ -418,33 +429,33 @@ class Predictor:
     async def _in_pool(self, fn: Any, *args: Any) -> Any:
         return await asyncio.wrap_future(self.executor.submit(fn, *args))
 
-    async def _run(self, body: bytes, info: dict[str, Any] | None, single: bool) -> tuple[Prepared, BatchOutput]:
+    async def _run(self, body: bytes, info: dict[str, Any] | None, route: Route) -> tuple[Prepared, BatchOutput]:
         gen = self.gen  # read once: this request is prepared for, and inferred by, this model
         self._admissible(gen)
         gen.inflight += 1
         try:
-            return await self._run_on(gen, body, info, single)
+            return await self._run_on(gen, body, info, route)
         finally:
             gen.inflight -= 1
 
     async def _run_on(self, gen: Generation, body: bytes, info: dict[str, Any] | None,
-                      single: bool) -> tuple[Prepared, BatchOutput]:
+                      route: Route) -> tuple[Prepared, BatchOutput]:
         batcher = gen.batcher
         t0 = time.perf_counter()
         if len(body) <= INLINE_MAX_BODY_BYTES and self.settings.inline_max_agents > 0:
-            req = self._parse(body)  # small: cheaper here than a thread hop
+            req = self._parse(body, route)  # small: cheaper here than a thread hop
             if len(req.agents) <= self.settings.inline_max_agents:
-                prepared, ticket = self._prepare(gen, req, single, t0)
+                prepared, ticket = self._prepare(gen, req, route, t0)
             else:
                 # admitted here, before waiting for a thread: the wait counts against the queue bound
-                site = self._check(req, single)
+                site = self._check(req, route)
                 early = batcher.admit(len(req.agents))
-                prepared, ticket = await self._prepare_in_pool(gen, req, single, t0, early, site)
+                prepared, ticket = await self._prepare_in_pool(gen, req, route, t0, early, site)
         else:
             # provisional, see above; capped at the per-request limit so an oversized request gets its 413, not a 503
             guess = min(len(body) // PROVISIONAL_BYTES_PER_AGENT, self.settings.max_agents_per_request)
             early = batcher.admit(max(1, guess))
-            prepared, ticket = await self._prepare_in_pool(gen, body, single, t0, early)
+            prepared, ticket = await self._prepare_in_pool(gen, body, route, t0, early)
         try:
             n = len(prepared.agent_ids)
             if info is not None:
@@ -458,11 +469,11 @@ class Predictor:
         self.metrics.stage.observe(out.infer_s, stage="infer")
         return prepared, out
 
-    async def _prepare_in_pool(self, gen: Generation, req: PredictRequest | bytes, single: bool, t0: float,
+    async def _prepare_in_pool(self, gen: Generation, req: PredictRequest | bytes, route: Route, t0: float,
                                early: Ticket, site: SiteMap | None = None) -> tuple[Prepared, Ticket]:
         """``_prepare`` on a worker thread, holding the ``early`` reservation while it waits (released on any failure)."""
         try:
-            cfut: Future[tuple[Prepared, Ticket]] = self.executor.submit(self._prepare, gen, req, single, t0, early,
+            cfut: Future[tuple[Prepared, Ticket]] = self.executor.submit(self._prepare, gen, req, route, t0, early,
                                                                          site)
         except BaseException:
             gen.batcher.release(early)
@@ -480,24 +491,24 @@ class Predictor:
         if not cfut.cancelled() and cfut.exception() is None:
             gen.batcher.release(cfut.result()[1])
 
-    def _parse(self, body: bytes) -> PredictRequest:
+    def _parse(self, body: bytes, route: Route) -> PredictRequest:
         precheck_request(body, self.settings.max_agents_per_request, self.settings.max_history_states)
-        return parse_request(body)
+        return parse_request(body, ConflictsRequest if route == "conflicts" else PredictRequest)
 
-    def _check(self, req: PredictRequest, single: bool) -> SiteMap:
+    def _check(self, req: PredictRequest, route: Route) -> SiteMap:
         """The per-request limits and the site lookup (before any reservation)."""
         n = len(req.agents)
         if n > self.settings.max_agents_per_request:
             raise TooLarge(f"{n} agents in one request; at most {self.settings.max_agents_per_request} are allowed "
                            "(MMP_MAX_AGENTS_PER_REQUEST)")
-        if single and n != 1:
+        if route == "render" and n != 1:
             raise RequestInvalid([entry(["body", "agents"], f"POST /v1/render takes exactly one agent, got {n}", "too_long")])
         site = self._site(req.site_id)
         if req.map_version is not None and not site.matches_version(req.map_version):
             raise MapVersionMismatch(site.site_id, req.map_version, site.map_version)
         return site
 
-    def _prepare(self, gen: Generation, req: PredictRequest | bytes, single: bool, t0: float,
+    def _prepare(self, gen: Generation, req: PredictRequest | bytes, route: Route, t0: float,
                  early: Ticket | None = None, site: SiteMap | None = None) -> tuple[Prepared, Ticket]:
         """Parse (when given bytes), check limits, admit, validate and resample, rasterize.
 
@@ -508,9 +519,9 @@ class Predictor:
         ticket: Ticket | None = early
         try:
             if isinstance(req, bytes):
-                req = self._parse(req)
+                req = self._parse(req, route)
             if site is None:
-                site = self._check(req, single)
+                site = self._check(req, route)
             n = len(req.agents)
             if ticket is not None and ticket.agents != n:
                 batcher.release(ticket)
@@ -627,6 +638,33 @@ class Predictor:
         md = gen.model.metadata
         doc = response.answer(prepared.site, prepared.request.frame, gen.model_ref, prepared.agent_ids,
                               prepared.intake.t_newest, prepared.warnings, dec, md.horizon_steps, md.step_s)
+        return response.to_bytes(doc)
+
+    def safety_distances(self, vehicle_types: list[str | None], requested_m: float | None) -> npt.NDArray[np.float64]:
+        """(N,) safety distance per vehicle, m: the request's, else its type's (MMP_CONFLICT_SAFETY_BY_TYPE_M), else
+        MMP_CONFLICT_SAFETY_DISTANCE_M."""
+        if requested_m is not None:
+            return np.full(len(vehicle_types), requested_m)
+        by_type: dict[str, float] = {str(k): v for k, v in self.settings.conflict_safety_by_type_m.items()}
+        default = self.settings.conflict_safety_distance_m
+        return np.array([by_type.get(v or "unknown", default) for v in vehicle_types], dtype=np.float64)
+
+    def _finish_conflicts(self, prepared: Prepared, out: BatchOutput) -> bytes:
+        dec = self._decode(prepared, out)
+        req = prepared.request
+        requested = getattr(req, "safety_distance_m", None)
+        order = response.mode_order(dec)
+        paths = np.take_along_axis(dec.site_paths, order[:, :, None, None], axis=1)
+        probs = np.take_along_axis(dec.probability, order, axis=1)
+        found = find_conflicts(paths, probs, prepared.poses, np.asarray(prepared.intake.sizes_m, dtype=np.float64),
+                               prepared.intake.t_newest, prepared.gen.model.metadata.step_s,
+                               self.safety_distances([a.vehicle_type for a in req.agents], requested))
+        ids = prepared.agent_ids
+        doc = {"site_id": prepared.site.site_id, "map_version": prepared.site.map_version,
+               "model": prepared.gen.model_ref, "safety_distance_m": requested,
+               "conflicts": [{"agent_ids": [ids[c.a], ids[c.b]], "probability": round(c.probability, 6),
+                              "earliest_t": round(c.earliest_t, 6), "min_distance_m": round(c.min_distance_m, 3),
+                              "modes": list(c.modes), "safety_distance_m": c.safety_distance_m} for c in found]}
         return response.to_bytes(doc)
 
     def _finish_render(self, prepared: Prepared, out: BatchOutput) -> bytes:

@@ -24,6 +24,12 @@ def _rounded(values: npt.NDArray[np.float64], decimals: int) -> list[Any]:
     return list(np.round(values, decimals).tolist())
 
 
+def mode_order(dec: Decoded) -> npt.NDArray[np.int64]:
+    """(N, M) each agent's modes by the probability the client gets, descending (ties by the raw probability): the
+    order of an answer's ``modes``, so rank r is ``modes[r]`` (conflicts name modes by this rank)."""
+    return np.lexsort((-dec.raw, -dec.probability), axis=-1)
+
+
 def answer(site: SiteMap, frame: str, model_ref: dict[str, Any], agent_ids: list[str],
            t_newest: npt.NDArray[np.float64], warnings: list[list[dict[str, str]]], dec: Decoded,
            horizon_steps: int, step_s: float) -> dict[str, Any]:
@@ -37,7 +43,7 @@ def answer(site: SiteMap, frame: str, model_ref: dict[str, Any], agent_ids: list
     else:
         a, b = _rounded(dec.site_paths[..., 0], 3), _rounded(dec.site_paths[..., 1], 3)
         ka, kb = "x", "y"
-    order = np.lexsort((-dec.raw, -dec.probability), axis=-1).tolist()
+    order = mode_order(dec).tolist()
     prob = dec.probability.tolist()
     raw = dec.raw.tolist()
     drv = dec.drivable.tolist()

@@ -149,6 +149,15 @@ class PredictRequest(BaseModel):
     )
 
 
+class ConflictsRequest(PredictRequest):
+    """Body of ``POST /v1/conflicts``: a ``/predict`` body, plus the safety distance."""
+
+    safety_distance_m: float | None = Field(
+        default=None, gt=0.0, le=200.0,
+        description="Two footprints closer than this conflict, metres. Default: MMP_CONFLICT_SAFETY_DISTANCE_M (5 m), "
+        "or per vehicle type MMP_CONFLICT_SAFETY_BY_TYPE_M (a pair uses the larger of its two).")
+
+
 # ----------------------------------------------------------------------------- response
 
 
@@ -220,6 +229,32 @@ class PredictResponse(BaseModel):
     frame: Frame = Field(description="Frame of the trajectory points (the request's).")
     model: ModelRef
     predictions: list[AgentPrediction]
+
+
+class ConflictItem(BaseModel):
+    """Two vehicles that may come within the safety distance of each other within the horizon."""
+
+    agent_ids: list[str] = Field(min_length=2, max_length=2, description="The pair, in request order.")
+    probability: float = Field(description="Σ p_a[i]·p_b[j] over the mode pairs whose footprints come within the "
+                               "safety distance, the two vehicles' modes taken as independent.")
+    earliest_t: float = Field(description="First time a conflicting mode pair comes within the safety distance, s "
+                              "(the request's epoch).")
+    min_distance_m: float = Field(description="Smallest footprint-to-footprint distance over the conflicting mode "
+                                  "pairs, metres (0: the boxes overlap).")
+    modes: list[int] = Field(min_length=2, max_length=2, description="The likeliest conflicting mode pair, as ranks "
+                             "in each agent's /predict answer (0 = its likeliest mode).")
+    safety_distance_m: float = Field(description="The safety distance used for this pair, metres.")
+
+
+class ConflictsResponse(BaseModel):
+    """Answer of ``POST /v1/conflicts``: pairs with a conflict probability above 0, most likely first."""
+
+    site_id: str
+    map_version: MapVersion
+    model: ModelRef
+    safety_distance_m: float | None = Field(description="The request's safety distance, or null when the "
+                                            "defaults (by vehicle type) applied.")
+    conflicts: list[ConflictItem]
 
 
 # ----------------------------------------------------------------------------- errors and probes

@@ -118,6 +118,17 @@ class Settings(BaseSettings):
         "refused with 409 and the loaded maps keep serving).",
     )
 
+    # ---- conflicts (service/conflicts.py)
+    conflict_safety_distance_m: float = Field(
+        default=5.0, gt=0.0, le=200.0,
+        description="Two vehicle footprints closer than this conflict (POST /v1/conflicts without safety_distance_m), m.",
+    )
+    conflict_safety_by_type_m: dict[Literal["pickup", "dump_truck", "haul_truck", "unknown"], float] = Field(
+        default_factory=dict,
+        description='Per vehicle type safety distances, m, as JSON, e.g. {"haul_truck": 10}; a pair uses the larger '
+        "of its two vehicles' distances. Types not named use MMP_CONFLICT_SAFETY_DISTANCE_M.",
+    )
+
     # ---- live accuracy (service/accuracy.py; docs/operations.md §Live accuracy)
     accuracy_enabled: bool = Field(
         default=True,

@@ -9,7 +9,7 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
-from service.schemas import EXAMPLES, ErrorResponse, PredictRequest, ValidationErrorResponse
+from service.schemas import EXAMPLES, ConflictsRequest, ErrorResponse, PredictRequest, ValidationErrorResponse
 
 ERROR_503 = {
     "model": ErrorResponse,
@@ -44,6 +44,17 @@ REQUEST_BODY = {
     }
 }
 
+CONFLICTS_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/json": {
+            "schema": {"$ref": "#/components/schemas/ConflictsRequest"},
+            "examples": {"local": {"summary": "Site frame (x/y metres), 8 m safety distance",
+                                   "value": {**EXAMPLES["local"], "safety_distance_m": 8.0}}},
+        }},
+    }
+}
+
 
 def openapi_builder(app: FastAPI) -> Callable[[], dict[str, Any]]:
     def build() -> dict[str, Any]:
@@ -52,10 +63,11 @@ def openapi_builder(app: FastAPI) -> Callable[[], dict[str, Any]]:
         doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes,
                           tags=app.openapi_tags)
         comps = doc.setdefault("components", {}).setdefault("schemas", {})
-        req = PredictRequest.model_json_schema(ref_template="#/components/schemas/{model}")
-        for name, sub in req.pop("$defs", {}).items():
-            comps.setdefault(name, sub)
-        comps["PredictRequest"] = req
+        for model in (PredictRequest, ConflictsRequest):
+            req = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            for name, sub in req.pop("$defs", {}).items():
+                comps.setdefault(name, sub)
+            comps[model.__name__] = req
         rid = {"name": "X-Request-ID", "in": "header", "required": False, "schema": {"type": "string", "maxLength": 128},
                "description": "Echoed on the response; generated when absent or not [A-Za-z0-9._:/+=@-]{1,128}."}
         for ops in doc.get("paths", {}).values():

@@ -7,10 +7,11 @@ from fastapi.responses import JSONResponse, Response
 
 from service.api.auth import require_admin
 from service.api.deps import PredictorDep, app_state, get_predictor, require_json
-from service.api.openapi import ERROR_401, ERROR_503, PREDICT_ERRORS, REQUEST_BODY
+from service.api.openapi import CONFLICTS_BODY, ERROR_401, ERROR_503, PREDICT_ERRORS, REQUEST_BODY
 from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from service.schemas import (
     AccuracyResponse,
+    ConflictsResponse,
     ErrorResponse,
     LiveResponse,
     ModelDescription,
@@ -42,6 +43,25 @@ def add_routes(app: FastAPI) -> None:
         body = await request.body()
         data = await predictor.predict_and_trim(body, request.scope.get("mmp"))
         return Response(data, media_type="application/json")
+
+    @app.post(
+        "/v1/conflicts",
+        summary="Which vehicles may come within a safety distance of which, when, and how likely",
+        response_model=None,
+        responses={200: {"model": ConflictsResponse, "description": "Pairs with a conflict probability above 0, most "
+                         "likely first."}, **PREDICT_ERRORS},
+        openapi_extra=CONFLICTS_BODY,
+        tags=["prediction"],
+    )
+    async def conflicts(request: Request) -> Response:
+        """A `/predict` body (plus `safety_distance_m`). Each agent's modes are predicted as for `/predict`; two
+        vehicles conflict on a mode pair when their length x width footprints, oriented along the modes, come within
+        the safety distance at some time of the horizon. The pair's probability sums the joint probabilities of its
+        conflicting mode pairs, the two vehicles' modes taken as independent (docs/api.md)."""
+        predictor = await get_predictor(request)
+        require_json(request)
+        body = await request.body()
+        return Response(await predictor.conflicts(body, request.scope.get("mmp")), media_type="application/json")
 
     @app.post(
         "/v1/render",
