@@ -18,11 +18,11 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from service.errors import RequestInvalid, TooLarge
 from service.history import MAX_SPEED_MPS, HistoryError, ResampledHistory, resample
@@ -38,6 +38,7 @@ from service.schemas import (
 )
 
 MAX_ERRORS = 50  # validation entries reported per request
+_Body = TypeVar("_Body", bound=BaseModel)
 _STATE_LOW = np.array([0.0, -MAX_ABS_ACCEL_MPS2, -MAX_ABS_YAW_RATE_RADPS], dtype=np.float64)
 _STATE_HIGH = np.array([MAX_SPEED_MPS, MAX_ABS_ACCEL_MPS2, MAX_ABS_YAW_RATE_RADPS], dtype=np.float64)
 
@@ -173,9 +174,9 @@ def _history_too_long(index: int, states: int, max_states: int) -> dict[str, Any
                  f"has {states} states; at most {max_states} are accepted (MMP_MAX_HISTORY_STATES)", "too_long")
 
 
-def parse_request(body: bytes, schema: type[PredictRequest] = PredictRequest) -> PredictRequest:
-    """JSON bytes → :class:`PredictRequest` (or a subclass: ``POST /v1/conflicts``'s); ``RequestInvalid`` with
-    FastAPI-style entries (NaN/Infinity refused)."""
+def parse_request(body: bytes, schema: type[_Body] = PredictRequest) -> _Body:  # type: ignore[assignment]
+    """JSON bytes → :class:`PredictRequest` (or another body model: ``POST /v1/conflicts``'s, the observations');
+    ``RequestInvalid`` with FastAPI-style entries (NaN/Infinity refused)."""
     try:
         return schema.model_validate_json(body)
     except ValidationError as exc:

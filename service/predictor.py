@@ -48,9 +48,10 @@ from service.metrics import ServiceMetrics
 from service.model import LoadedModel, ModelError, load_model
 from service.raster import RasterSpec, prepare_site, rasterize_batch
 from service.render import draw_modes, encode_png
-from service.schemas import ConflictsRequest, PredictRequest
+from service.schemas import ConflictsRequest, ObservationsRequest, PredictRequest
 from service.settings import Settings
 from service.shadow import ShadowJob, ShadowRunner
+from service.streams import StreamBuffer, StreamConfig, observation_columns
 
 log = logging.getLogger(__name__)
 
@@ -184,6 +185,9 @@ class Predictor:
                 max_agents=settings.accuracy_max_agents, per_agent=settings.accuracy_per_agent,
                 min_interval_s=settings.accuracy_min_interval_s, ttl_s=settings.accuracy_ttl_s,
                 window=settings.accuracy_window, max_gap_s=settings.accuracy_max_gap_s), metrics, start=False)
+        self.streams = StreamBuffer(StreamConfig(
+            keep_s=settings.stream_keep_s, max_points=settings.stream_max_points, ttl_s=settings.stream_ttl_s,
+            max_vehicles=min(settings.stream_max_vehicles_per_site, settings.max_agents_per_request)))
         self.shadow: ShadowRunner | None = None
         self.shadow_error = resources.shadow_error
         if resources.shadow is not None:
@@ -418,6 +422,76 @@ class Predictor:
             return self._finish_conflicts(prepared, out)
         return await self._in_pool(self._finish_conflicts, prepared, out)
 
+    # ---- streamed positions (service/streams.py)
+
+    async def observe(self, site_id: str, body: bytes) -> bytes:
+        """``POST /v1/sites/{site_id}/observations``: validate, project and buffer a batch of position updates."""
+        if self.state == "stopped":
+            raise Unavailable("stopping", "the service is shutting down")
+        site = self._site(site_id)
+        if len(body) <= INLINE_MAX_BODY_BYTES:
+            return self._observe(site, body)
+        return await self._in_pool(self._observe, site, body)
+
+    def _observe(self, site: SiteMap, body: bytes) -> bytes:
+        req = parse_request(body, ObservationsRequest)
+        n = len(req.observations)
+        if n > self.settings.stream_max_observations:
+            raise TooLarge(f"{n} observations in one request; at most {self.settings.stream_max_observations} are "
+                           "allowed (MMP_STREAM_MAX_OBSERVATIONS)")
+        cols = observation_columns(req, site)
+        counts = self.streams.add(site.site_id, cols)
+        if self.tracker is not None:  # the updates are ground truth for earlier predictions of these vehicles
+            ids = cols["agent_id"]
+            groups: dict[str, list[int]] = {}
+            for i, agent_id in enumerate(ids):
+                groups.setdefault(agent_id, []).append(i)
+            observed = []
+            for idx in groups.values():
+                ix = np.asarray(idx)[np.argsort(cols["t"][idx], kind="stable")]
+                observed.append((cols["t"][ix], cols["x"][ix], cols["y"][ix]))
+            vtypes = [cols["vehicle_type"][idx[-1]] or "unspecified" for idx in groups.values()]
+            self.tracker.submit(Job(site, list(groups), vtypes, observed, []))
+        return response.to_bytes({"site_id": site.site_id, **counts, "vehicles": len(self.streams.live(site.site_id))})
+
+    def _stream_request(self, site_id: str, frame: str, filter_non_drivable: bool, map_version: str | None,
+                        schema: type[PredictRequest] = PredictRequest, **extra: Any) -> PredictRequest:
+        site = self._site(site_id)
+        if map_version is not None and not site.matches_version(map_version):
+            raise MapVersionMismatch(site.site_id, map_version, site.map_version)
+        agents = self.streams.agents(site.site_id, self.settings.max_history_gap_s)
+        req = schema.model_construct(site_id=site.site_id, frame="local", filter_non_drivable=filter_non_drivable,
+                                     map_version=map_version, agents=agents, **extra)
+        req._answer_frame = frame  # histories are site frame; the answer is in the frame asked for
+        return req
+
+    async def predict_site(self, site_id: str, frame: str = "local", filter_non_drivable: bool = True,
+                           map_version: str | None = None, info: dict[str, Any] | None = None) -> bytes:
+        """``GET /v1/sites/{site_id}/predictions``: every live streamed vehicle of the site, as ``/predict`` answers."""
+        req = self._stream_request(site_id, frame, filter_non_drivable, map_version)
+        if not req.agents:
+            gen = self.gen
+            site = self._site(site_id)
+            return response.to_bytes({"site_id": site.site_id, "map_version": site.map_version, "frame": frame,
+                                      "model": gen.model_ref, "predictions": []})
+        prepared, out = await self._run(req, info, "predict")
+        if self._inline(prepared):
+            return self._finish_predict(prepared, out)
+        return await self._in_pool(self._finish_predict, prepared, out)
+
+    async def conflicts_site(self, site_id: str, safety_distance_m: float | None = None,
+                             map_version: str | None = None, info: dict[str, Any] | None = None) -> bytes:
+        """``GET /v1/sites/{site_id}/conflicts``: ``/v1/conflicts`` over the site's live streamed vehicles."""
+        req = self._stream_request(site_id, "local", True, map_version, ConflictsRequest,
+                                   safety_distance_m=safety_distance_m)
+        if len(req.agents) < 2:
+            site = self._site(site_id)
+            return response.to_bytes({"site_id": site.site_id, "map_version": site.map_version,
+                                      "model": self.gen.model_ref, "safety_distance_m": safety_distance_m,
+                                      "conflicts": []})
+        prepared, out = await self._run(req, info, "conflicts")
+        return await self._in_pool(self._finish_conflicts, prepared, out)
+
     async def render(self, body: bytes, info: dict[str, Any] | None = None) -> bytes:
         """``POST /v1/render``: JSON body with one agent → PNG bytes."""
         prepared, out = await self._run(body, info, "render")
@@ -429,7 +503,8 @@ class Predictor:
     async def _in_pool(self, fn: Any, *args: Any) -> Any:
         return await asyncio.wrap_future(self.executor.submit(fn, *args))
 
-    async def _run(self, body: bytes, info: dict[str, Any] | None, route: Route) -> tuple[Prepared, BatchOutput]:
+    async def _run(self, body: bytes | PredictRequest, info: dict[str, Any] | None,
+                   route: Route) -> tuple[Prepared, BatchOutput]:
         gen = self.gen  # read once: this request is prepared for, and inferred by, this model
         self._admissible(gen)
         gen.inflight += 1
@@ -438,12 +513,14 @@ class Predictor:
         finally:
             gen.inflight -= 1
 
-    async def _run_on(self, gen: Generation, body: bytes, info: dict[str, Any] | None,
+    async def _run_on(self, gen: Generation, body: bytes | PredictRequest, info: dict[str, Any] | None,
                       route: Route) -> tuple[Prepared, BatchOutput]:
         batcher = gen.batcher
         t0 = time.perf_counter()
-        if len(body) <= INLINE_MAX_BODY_BYTES and self.settings.inline_max_agents > 0:
+        req: PredictRequest | None = body if isinstance(body, PredictRequest) else None  # built by the streaming path
+        if isinstance(body, bytes) and len(body) <= INLINE_MAX_BODY_BYTES and self.settings.inline_max_agents > 0:
             req = self._parse(body, route)  # small: cheaper here than a thread hop
+        if req is not None:
             if len(req.agents) <= self.settings.inline_max_agents:
                 prepared, ticket = self._prepare(gen, req, route, t0)
             else:
@@ -452,6 +529,7 @@ class Predictor:
                 early = batcher.admit(len(req.agents))
                 prepared, ticket = await self._prepare_in_pool(gen, req, route, t0, early, site)
         else:
+            assert isinstance(body, bytes)
             # provisional, see above; capped at the per-request limit so an oversized request gets its 413, not a 503
             guess = min(len(body) // PROVISIONAL_BYTES_PER_AGENT, self.settings.max_agents_per_request)
             early = batcher.admit(max(1, guess))
@@ -636,7 +714,7 @@ class Predictor:
     def _serialize(self, prepared: Prepared, dec: Decoded) -> bytes:
         gen = prepared.gen
         md = gen.model.metadata
-        doc = response.answer(prepared.site, prepared.request.frame, gen.model_ref, prepared.agent_ids,
+        doc = response.answer(prepared.site, prepared.request.answer_frame, gen.model_ref, prepared.agent_ids,
                               prepared.intake.t_newest, prepared.warnings, dec, md.horizon_steps, md.step_s)
         return response.to_bytes(doc)
 

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr
 
 from service.history import MAX_SPEED_MPS
 from service.mapfile import SiteMapFile
@@ -147,6 +147,54 @@ class PredictRequest(BaseModel):
     agents: list[Agent] = Field(
         min_length=1, description="Vehicles to predict, at most MMP_MAX_AGENTS_PER_REQUEST (default 256; 413 above). /v1/render takes exactly one."
     )
+    #: Set by the streaming path only (histories from the track buffer are site frame; the answer's frame may not be).
+    _answer_frame: str | None = PrivateAttr(default=None)
+
+    @property
+    def answer_frame(self) -> str:
+        """The frame of the answer's points: the request's, or what GET /v1/sites/{site_id}/predictions asked for."""
+        return self._answer_frame or self.frame
+
+
+class Observation(BaseModel):
+    """One position update of a vehicle (``POST /v1/sites/{site_id}/observations``). Field rules and units as a
+    ``/predict`` history state; heading and speed may be absent (then derived from the vehicle's buffered positions)."""
+
+    model_config = _STRICT
+
+    agent_id: str = Field(min_length=1, max_length=128, description="Client's id of the vehicle.")
+    t: float = Field(ge=-MAX_ABS_T_S, le=MAX_ABS_T_S, description="GNSS measurement time, seconds (any epoch, the same "
+                     "for every vehicle of the site, e.g. Unix time).")
+    x: float | None = Field(default=None, ge=-MAX_ABS_XY_M, le=MAX_ABS_XY_M, description="Site frame, metres east of the site origin. Required with frame 'local', absent with 'wgs84'.")
+    y: float | None = Field(default=None, ge=-MAX_ABS_XY_M, le=MAX_ABS_XY_M, description="Site frame, metres north of the site origin. Required with frame 'local', absent with 'wgs84'.")
+    lon: float | None = Field(default=None, ge=-180.0, le=180.0, description="WGS84 longitude, degrees. Required with frame 'wgs84', absent with 'local'.")
+    lat: float | None = Field(default=None, ge=-90.0, le=90.0, description="WGS84 latitude, degrees. Required with frame 'wgs84', absent with 'local'.")
+    heading: float | None = Field(default=None, ge=-MAX_ABS_HEADING_RAD, le=MAX_ABS_HEADING_RAD, description="Heading, radians counter-clockwise from east (site +x for 'local', true east for 'wgs84'). Absent: the course between this vehicle's buffered positions.")
+    speed: float | None = Field(default=None, ge=0.0, le=MAX_SPEED_MPS, description=f"Speed over ground, m/s (0 to {MAX_SPEED_MPS:g}). Absent: distance over time between buffered positions.")
+    accuracy_m: float | None = Field(default=None, gt=0.0, le=1000.0, description="1-sigma horizontal accuracy of the position, metres (kept with the state; informational).")
+    vehicle_type: VehicleType | None = Field(default=None, description="As in /predict; the latest given is kept.")
+    length_m: float | None = Field(default=None, gt=0.0, le=MAX_VEHICLE_LENGTH_M, description="Vehicle length, metres.")
+    width_m: float | None = Field(default=None, gt=0.0, le=MAX_VEHICLE_WIDTH_M, description="Vehicle width, metres.")
+
+
+class ObservationsRequest(BaseModel):
+    """Body of ``POST /v1/sites/{site_id}/observations``: a batch of position updates, any vehicles, any order."""
+
+    model_config = _STRICT
+
+    frame: Frame = Field(default="local", description="'local': x/y site-frame metres; 'wgs84': lon/lat degrees.")
+    observations: list[Observation] = Field(min_length=1, description="Position updates, at most "
+                                            "MMP_STREAM_MAX_OBSERVATIONS per request (413 above).")
+
+
+class ObservationsResponse(BaseModel):
+    site_id: str
+    accepted: int = Field(description="Updates added to the track buffer.")
+    duplicates: int = Field(description="Updates dropped: the vehicle already has a state at that time.")
+    out_of_order: int = Field(description="Accepted updates older than the vehicle's newest state (put in order).")
+    too_old: int = Field(description="Updates dropped: older than the buffer's window (MMP_STREAM_KEEP_S) behind "
+                         "the vehicle's newest state.")
+    vehicles: int = Field(description="Live vehicles of the site after this batch.")
 
 
 class ConflictsRequest(PredictRequest):
@@ -293,6 +341,10 @@ class LiveResponse(BaseModel):
 class ReadyResponse(BaseModel):
     status: Literal["ready", "not_ready"]
     reason: str | None = Field(default=None, description="Why not ready: 'starting', 'warming_up', 'draining' or a load failure.")
+    streams: Literal["rebuilding", "ready"] | None = Field(
+        default=None, description="The streamed-position buffer: 'rebuilding' until MMP_STREAM_KEEP_S after the "
+        "first observation since start-up (the predictions of streamed vehicles may rest on short histories until "
+        "then), then 'ready'. /predict does not depend on it.")
 
 
 class Origin(BaseModel):

@@ -118,6 +118,25 @@ class Settings(BaseSettings):
         "refused with 409 and the loaded maps keep serving).",
     )
 
+    # ---- streamed positions (service/streams.py)
+    stream_keep_s: float = Field(
+        default=5.0, gt=0.0, le=600.0,
+        description="Seconds of states the track buffer keeps per vehicle (the model's 2.5 s history plus a margin), s.",
+    )
+    stream_max_points: int = Field(default=64, ge=2, le=10_000, description="Most states kept per streamed vehicle.")
+    stream_ttl_s: float = Field(
+        default=10.0, gt=0.0, le=86_400.0,
+        description="A streamed vehicle without an update for this long (wall clock) is no longer live and is dropped, s.",
+    )
+    stream_max_vehicles_per_site: int = Field(
+        default=256, ge=1, le=100_000,
+        description="Most streamed vehicles per site (the least recently updated one makes room); capped at "
+        "MMP_MAX_AGENTS_PER_REQUEST, since one GET predicts them all.",
+    )
+    stream_max_observations: int = Field(
+        default=10_000, ge=1, le=1_000_000, description="Most updates in one POST .../observations (413 above).",
+    )
+
     # ---- conflicts (service/conflicts.py)
     conflict_safety_distance_m: float = Field(
         default=5.0, gt=0.0, le=200.0,

@@ -354,7 +354,7 @@ def test_503_not_ready_and_queue_full(small: AppClient) -> None:
 def test_draining_readiness(model_path: Path) -> None:
     c = AppClient(create_app(Settings(model_path=model_path, maps_dir=REPO / "maps", access_log=False, warmup_runs=0)))
     try:
-        assert c.get("/health/ready").json() == {"status": "ready", "reason": None}
+        assert c.get("/health/ready").json() == {"status": "ready", "reason": None, "streams": "rebuilding"}
         c.app.state.mmp.begin_drain()
         r = c.get("/health/ready")
         assert r.status_code == 503 and r.json()["reason"] == "draining"

@@ -94,7 +94,7 @@ def _post_into(server: Server, content: bytes, result: dict[str, int]) -> None:
 def test_every_endpoint(server: Server) -> None:
     h = server.http
     assert h.get("/health/live").json() == {"status": "alive"}
-    assert h.get("/health/ready").json() == {"status": "ready", "reason": None}
+    assert h.get("/health/ready").json() == {"status": "ready", "reason": None, "streams": "rebuilding"}
     m = h.get("/v1/model").json()
     assert m["name"] == "fixture-cv" and len(m["sha256"]) == 64
     assert [s["id"] for s in h.get("/v1/sites").json()["sites"]] == ["demo-pit", "pit-000-001", "pit-000-015"]

@@ -11,7 +11,7 @@ from service.api.deps import app_state
 from service.errors import Forbidden
 from service.settings import Settings
 
-_PROTECTED_PREFIXES = ("/predict", "/v1/render", "/admin/")  # need the token when MMP_API_TOKEN is set
+_PROTECTED_PREFIXES = ("/predict", "/v1/render", "/v1/conflicts", "/v1/sites/", "/admin/")  # need the token when MMP_API_TOKEN is set
 UNAUTHORIZED_DETAIL = "missing or wrong bearer token (send 'Authorization: Bearer <MMP_API_TOKEN>')"
 
 

@@ -78,7 +78,7 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
         lifespan=lifespan,
         docs_url=None,  # served offline by add_docs_pages
         redoc_url=None,
-        openapi_tags=[{"name": "prediction"}, {"name": "model"}, {"name": "operations"}],
+        openapi_tags=[{"name": "prediction"}, {"name": "streams"}, {"name": "model"}, {"name": "operations"}],
     )
     app.state.mmp = state
     add_routes(app)

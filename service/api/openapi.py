@@ -9,7 +9,14 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
-from service.schemas import EXAMPLES, ConflictsRequest, ErrorResponse, PredictRequest, ValidationErrorResponse
+from service.schemas import (
+    EXAMPLES,
+    ConflictsRequest,
+    ErrorResponse,
+    ObservationsRequest,
+    PredictRequest,
+    ValidationErrorResponse,
+)
 
 ERROR_503 = {
     "model": ErrorResponse,
@@ -55,6 +62,22 @@ CONFLICTS_BODY = {
     }
 }
 
+OBSERVATIONS_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/json": {
+            "schema": {"$ref": "#/components/schemas/ObservationsRequest"},
+            "examples": {"local": {"summary": "Two 1 Hz fixes of one truck, one of another (site frame)", "value": {
+                "frame": "local", "observations": [
+                    {"agent_id": "haul-17", "t": 1765600000.0, "x": -270.0, "y": -1.69, "speed": 8.0,
+                     "vehicle_type": "haul_truck"},
+                    {"agent_id": "haul-17", "t": 1765600001.0, "x": -262.1, "y": -2.74, "accuracy_m": 0.8},
+                    {"agent_id": "pickup-3", "t": 1765600000.6, "x": 40.2, "y": 12.0, "heading": 3.1,
+                     "speed": 11.0, "vehicle_type": "pickup"}]}}},
+        }},
+    }
+}
+
 
 def openapi_builder(app: FastAPI) -> Callable[[], dict[str, Any]]:
     def build() -> dict[str, Any]:
@@ -63,7 +86,7 @@ def openapi_builder(app: FastAPI) -> Callable[[], dict[str, Any]]:
         doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes,
                           tags=app.openapi_tags)
         comps = doc.setdefault("components", {}).setdefault("schemas", {})
-        for model in (PredictRequest, ConflictsRequest):
+        for model in (PredictRequest, ConflictsRequest, ObservationsRequest):
             req = model.model_json_schema(ref_template="#/components/schemas/{model}")
             for name, sub in req.pop("$defs", {}).items():
                 comps.setdefault(name, sub)

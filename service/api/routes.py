@@ -2,19 +2,23 @@
 
 from __future__ import annotations
 
-from fastapi import Depends, FastAPI, Request
+from typing import Annotated
+
+from fastapi import Depends, FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
 
 from service.api.auth import require_admin
 from service.api.deps import PredictorDep, app_state, get_predictor, require_json
-from service.api.openapi import CONFLICTS_BODY, ERROR_401, ERROR_503, PREDICT_ERRORS, REQUEST_BODY
+from service.api.openapi import CONFLICTS_BODY, ERROR_401, ERROR_503, OBSERVATIONS_BODY, PREDICT_ERRORS, REQUEST_BODY
 from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
 from service.schemas import (
     AccuracyResponse,
     ConflictsResponse,
     ErrorResponse,
+    Frame,
     LiveResponse,
     ModelDescription,
+    ObservationsResponse,
     PredictResponse,
     ReadyResponse,
     SitesResponse,
@@ -64,6 +68,63 @@ def add_routes(app: FastAPI) -> None:
         return Response(await predictor.conflicts(body, request.scope.get("mmp")), media_type="application/json")
 
     @app.post(
+        "/v1/sites/{site_id}/observations",
+        summary="Stream position updates into the site's track buffer",
+        response_model=ObservationsResponse,
+        responses={**PREDICT_ERRORS},
+        openapi_extra=OBSERVATIONS_BODY,
+        tags=["streams"],
+    )
+    async def observations(site_id: str, request: Request) -> Response:
+        """A batch of position updates (any vehicles, any order, e.g. 1 Hz GNSS fixes); same field rules and units as
+        `/predict`'s history states, heading and speed optional. Out-of-order updates are put in order, duplicates
+        (same vehicle, same `t`) dropped, vehicles without an update for MMP_STREAM_TTL_S dropped."""
+        predictor = await get_predictor(request)
+        require_json(request)
+        body = await request.body()
+        return Response(await predictor.observe(site_id, body), media_type="application/json")
+
+    @app.get(
+        "/v1/sites/{site_id}/predictions",
+        summary="Predict every live streamed vehicle of the site",
+        response_model=None,
+        responses={200: {"model": PredictResponse, "description": "As /predict, vehicles sorted by agent_id."},
+                   **PREDICT_ERRORS},
+        tags=["streams"],
+    )
+    async def site_predictions(
+        site_id: str, request: Request,
+        frame: Annotated[Frame, Query(description="Frame of the answer's points: 'local' or 'wgs84'.")] = "local",
+        filter_non_drivable: Annotated[bool, Query(description="As in /predict.")] = True,
+        map_version: Annotated[str | None, Query(min_length=1, max_length=100,
+                                                 description="As in /predict: 409 when another map is held.")] = None,
+    ) -> Response:
+        """Every vehicle with an update in the last MMP_STREAM_TTL_S, from its buffered history, through the same
+        path as `/predict` (model, validation, warnings, drivable filter, answer)."""
+        predictor = await get_predictor(request)
+        data = await predictor.predict_site(site_id, frame, filter_non_drivable, map_version,
+                                            request.scope.get("mmp"))
+        return Response(data, media_type="application/json")
+
+    @app.get(
+        "/v1/sites/{site_id}/conflicts",
+        summary="Conflicts between the live streamed vehicles of the site",
+        response_model=None,
+        responses={200: {"model": ConflictsResponse, "description": "As POST /v1/conflicts."}, **PREDICT_ERRORS},
+        tags=["streams"],
+    )
+    async def site_conflicts(
+        site_id: str, request: Request,
+        safety_distance_m: Annotated[float | None, Query(gt=0.0, le=200.0, description="As in POST /v1/conflicts, "
+                                                         "metres.")] = None,
+        map_version: Annotated[str | None, Query(min_length=1, max_length=100)] = None,
+    ) -> Response:
+        """`POST /v1/conflicts` over every live streamed vehicle of the site."""
+        predictor = await get_predictor(request)
+        data = await predictor.conflicts_site(site_id, safety_distance_m, map_version, request.scope.get("mmp"))
+        return Response(data, media_type="application/json")
+
+    @app.post(
         "/v1/render",
         summary="PNG of the raster the model saw, with the predicted modes drawn on it",
         response_class=Response,
@@ -90,9 +151,11 @@ def add_routes(app: FastAPI) -> None:
         responses={503: {"model": ReadyResponse, "description": "Not ready; `reason` says why."}},
     )
     async def ready(request: Request) -> JSONResponse:
-        ok, reason = app_state(request).readiness()
+        st = app_state(request)
+        ok, reason = st.readiness()
         if ok:
-            return JSONResponse({"status": "ready", "reason": None})
+            streams = st.predictor.streams.state() if st.predictor is not None else None
+            return JSONResponse({"status": "ready", "reason": None, "streams": streams})
         return JSONResponse({"status": "not_ready", "reason": reason}, status_code=503,
                             headers={"Retry-After": str(app_state(request).settings.retry_after_s)})
 
