@@ -42,6 +42,8 @@ class Conflict:
     min_distance_m: float  # footprint distance where the centres of a conflicting mode pair come closest
     modes: tuple[int, int]  # the likeliest conflicting mode pair
     safety_distance_m: float
+    a_xy: tuple[float, float] = (0.0, 0.0)  # site frame, m: both vehicles on the likeliest pair at its first
+    b_xy: tuple[float, float] = (0.0, 0.0)  # conflicting time (where a map shows the conflict)
 
 
 def mode_headings(paths: npt.NDArray[np.float64], start_xy: npt.NDArray[np.float64],
@@ -198,9 +200,13 @@ def find_conflicts(paths: npt.NDArray[np.float64], probabilities: npt.NDArray[np
     best = np.where(pair_hit[keep], joint[keep], -1.0).reshape(len(keep), mm).argmax(axis=1)
     bi, bj = np.unravel_index(best, (centre.shape[1], centre.shape[2]))
     earliest = np.where(pair_hit[keep], first_k[keep], k).reshape(len(keep), mm).min(axis=1)
+    k_likely = first_k[keep, bi, bj]
+    where_a, where_b = xy[ia[keep], bi, k_likely], xy[ib[keep], bj, k_likely]
     for q, p in enumerate(keep):
         out.append(Conflict(a=int(ia[p]), b=int(ib[p]), probability=float(min(prob[p], 1.0)),
                             earliest_t=t_ref + float(earliest[q]) * step_s, min_distance_m=float(gap[q]),
-                            modes=(int(bi[q]), int(bj[q])), safety_distance_m=float(reach[p])))
+                            modes=(int(bi[q]), int(bj[q])), safety_distance_m=float(reach[p]),
+                            a_xy=(float(where_a[q, 0]), float(where_a[q, 1])),
+                            b_xy=(float(where_b[q, 0]), float(where_b[q, 1]))))
     out.sort(key=lambda c: (-c.probability, c.earliest_t, c.a, c.b))
     return out

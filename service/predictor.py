@@ -163,6 +163,7 @@ class Prepared:
     states: npt.NDArray[np.float32]  # (N, 3)
     timings: dict[str, float] = field(default_factory=dict)
     mirrored: bool = False  # rasters/states mirrored for the model's drive side (service.drive_side)
+    geojson: bool = False  # answer as an RFC 7946 FeatureCollection (Accept: application/geo+json)
 
     @property
     def warnings(self) -> list[list[dict[str, str]]]:
@@ -401,23 +402,25 @@ class Predictor:
 
     # ---- the pipeline
 
-    async def predict(self, body: bytes, info: dict[str, Any] | None = None) -> bytes:
-        """``POST /predict``: JSON body → JSON response bytes."""
+    async def predict(self, body: bytes, info: dict[str, Any] | None = None, geojson: bool = False) -> bytes:
+        """``POST /predict``: JSON body → JSON (or GeoJSON) response bytes."""
         prepared, out = await self._run(body, info, "predict")
+        prepared.geojson = geojson
         if self._inline(prepared):
             return self._finish_predict(prepared, out)
         return await self._in_pool(self._finish_predict, prepared, out)
 
-    async def predict_and_trim(self, body: bytes, info: dict[str, Any] | None = None) -> bytes:
+    async def predict_and_trim(self, body: bytes, info: dict[str, Any] | None = None, geojson: bool = False) -> bytes:
         """:meth:`predict`, then, after a large request, free memory back to the OS (see :func:`release_memory`)."""
-        data = await self.predict(body, info)
+        data = await self.predict(body, info, geojson)
         if len(body) >= TRIM_AFTER_BODY_BYTES:
             await asyncio.get_running_loop().run_in_executor(self.executor, release_memory)
         return data
 
-    async def conflicts(self, body: bytes, info: dict[str, Any] | None = None) -> bytes:
+    async def conflicts(self, body: bytes, info: dict[str, Any] | None = None, geojson: bool = False) -> bytes:
         """``POST /v1/conflicts``: a ``/predict`` body → the pairs that may come within the safety distance."""
         prepared, out = await self._run(body, info, "conflicts")
+        prepared.geojson = geojson
         if self._inline(prepared):
             return self._finish_conflicts(prepared, out)
         return await self._in_pool(self._finish_conflicts, prepared, out)
@@ -466,30 +469,37 @@ class Predictor:
         return req
 
     async def predict_site(self, site_id: str, frame: str = "local", filter_non_drivable: bool = True,
-                           map_version: str | None = None, info: dict[str, Any] | None = None) -> bytes:
+                           map_version: str | None = None, info: dict[str, Any] | None = None,
+                           geojson: bool = False) -> bytes:
         """``GET /v1/sites/{site_id}/predictions``: every live streamed vehicle of the site, as ``/predict`` answers."""
         req = self._stream_request(site_id, frame, filter_non_drivable, map_version)
         if not req.agents:
             gen = self.gen
             site = self._site(site_id)
+            if geojson:
+                return response.to_bytes({"type": "FeatureCollection", "site_id": site.site_id,
+                                          "map_version": site.map_version, "model": gen.model_ref, "features": []})
             return response.to_bytes({"site_id": site.site_id, "map_version": site.map_version, "frame": frame,
                                       "model": gen.model_ref, "predictions": []})
         prepared, out = await self._run(req, info, "predict")
+        prepared.geojson = geojson
         if self._inline(prepared):
             return self._finish_predict(prepared, out)
         return await self._in_pool(self._finish_predict, prepared, out)
 
     async def conflicts_site(self, site_id: str, safety_distance_m: float | None = None,
-                             map_version: str | None = None, info: dict[str, Any] | None = None) -> bytes:
+                             map_version: str | None = None, info: dict[str, Any] | None = None,
+                             geojson: bool = False) -> bytes:
         """``GET /v1/sites/{site_id}/conflicts``: ``/v1/conflicts`` over the site's live streamed vehicles."""
         req = self._stream_request(site_id, "local", True, map_version, ConflictsRequest,
                                    safety_distance_m=safety_distance_m)
         if len(req.agents) < 2:
             site = self._site(site_id)
-            return response.to_bytes({"site_id": site.site_id, "map_version": site.map_version,
-                                      "model": self.gen.model_ref, "safety_distance_m": safety_distance_m,
-                                      "conflicts": []})
+            doc: dict[str, Any] = {"site_id": site.site_id, "map_version": site.map_version, "model": self.gen.model_ref,
+                   "safety_distance_m": safety_distance_m, "conflicts": []}
+            return response.to_bytes(response.conflicts_geojson(site, doc, []) if geojson else doc)
         prepared, out = await self._run(req, info, "conflicts")
+        prepared.geojson = geojson
         return await self._in_pool(self._finish_conflicts, prepared, out)
 
     async def render(self, body: bytes, info: dict[str, Any] | None = None) -> bytes:
@@ -714,8 +724,12 @@ class Predictor:
     def _serialize(self, prepared: Prepared, dec: Decoded) -> bytes:
         gen = prepared.gen
         md = gen.model.metadata
-        doc = response.answer(prepared.site, prepared.request.answer_frame, gen.model_ref, prepared.agent_ids,
-                              prepared.intake.t_newest, prepared.warnings, dec, md.horizon_steps, md.step_s)
+        if prepared.geojson:
+            doc = response.answer_geojson(prepared.site, gen.model_ref, prepared.agent_ids, prepared.intake.t_newest,
+                                          prepared.poses, prepared.warnings, dec, md.horizon_steps, md.step_s)
+        else:
+            doc = response.answer(prepared.site, prepared.request.answer_frame, gen.model_ref, prepared.agent_ids,
+                                  prepared.intake.t_newest, prepared.warnings, dec, md.horizon_steps, md.step_s)
         return response.to_bytes(doc)
 
     def safety_distances(self, vehicle_types: list[str | None], requested_m: float | None) -> npt.NDArray[np.float64]:
@@ -743,6 +757,8 @@ class Predictor:
                "conflicts": [{"agent_ids": [ids[c.a], ids[c.b]], "probability": round(c.probability, 6),
                               "earliest_t": round(c.earliest_t, 6), "min_distance_m": round(c.min_distance_m, 3),
                               "modes": list(c.modes), "safety_distance_m": c.safety_distance_m} for c in found]}
+        if prepared.geojson:
+            return response.to_bytes(response.conflicts_geojson(prepared.site, doc, [(c.a_xy, c.b_xy) for c in found]))
         return response.to_bytes(doc)
 
     def _finish_render(self, prepared: Prepared, out: BatchOutput) -> bytes:

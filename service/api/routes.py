@@ -11,6 +11,7 @@ from service.api.auth import require_admin
 from service.api.deps import PredictorDep, app_state, get_predictor, require_json
 from service.api.openapi import CONFLICTS_BODY, ERROR_401, ERROR_503, OBSERVATIONS_BODY, PREDICT_ERRORS, REQUEST_BODY
 from service.metrics import CONTENT_TYPE as METRICS_CONTENT_TYPE
+from service.response import GEOJSON_MEDIA_TYPE, wants_geojson
 from service.schemas import (
     AccuracyResponse,
     ConflictsResponse,
@@ -45,8 +46,9 @@ def add_routes(app: FastAPI) -> None:
         predictor = await get_predictor(request)
         require_json(request)
         body = await request.body()
-        data = await predictor.predict_and_trim(body, request.scope.get("mmp"))
-        return Response(data, media_type="application/json")
+        geo = wants_geojson(request.headers.get("accept", ""))
+        data = await predictor.predict_and_trim(body, request.scope.get("mmp"), geo)
+        return Response(data, media_type=GEOJSON_MEDIA_TYPE if geo else "application/json")
 
     @app.post(
         "/v1/conflicts",
@@ -65,7 +67,9 @@ def add_routes(app: FastAPI) -> None:
         predictor = await get_predictor(request)
         require_json(request)
         body = await request.body()
-        return Response(await predictor.conflicts(body, request.scope.get("mmp")), media_type="application/json")
+        geo = wants_geojson(request.headers.get("accept", ""))
+        return Response(await predictor.conflicts(body, request.scope.get("mmp"), geo),
+                        media_type=GEOJSON_MEDIA_TYPE if geo else "application/json")
 
     @app.post(
         "/v1/sites/{site_id}/observations",
@@ -102,9 +106,10 @@ def add_routes(app: FastAPI) -> None:
         """Every vehicle with an update in the last MMP_STREAM_TTL_S, from its buffered history, through the same
         path as `/predict` (model, validation, warnings, drivable filter, answer)."""
         predictor = await get_predictor(request)
+        geo = wants_geojson(request.headers.get("accept", ""))
         data = await predictor.predict_site(site_id, frame, filter_non_drivable, map_version,
-                                            request.scope.get("mmp"))
-        return Response(data, media_type="application/json")
+                                            request.scope.get("mmp"), geo)
+        return Response(data, media_type=GEOJSON_MEDIA_TYPE if geo else "application/json")
 
     @app.get(
         "/v1/sites/{site_id}/conflicts",
@@ -121,8 +126,9 @@ def add_routes(app: FastAPI) -> None:
     ) -> Response:
         """`POST /v1/conflicts` over every live streamed vehicle of the site."""
         predictor = await get_predictor(request)
-        data = await predictor.conflicts_site(site_id, safety_distance_m, map_version, request.scope.get("mmp"))
-        return Response(data, media_type="application/json")
+        geo = wants_geojson(request.headers.get("accept", ""))
+        data = await predictor.conflicts_site(site_id, safety_distance_m, map_version, request.scope.get("mmp"), geo)
+        return Response(data, media_type=GEOJSON_MEDIA_TYPE if geo else "application/json")
 
     @app.post(
         "/v1/render",
