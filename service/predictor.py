@@ -29,6 +29,7 @@ import logging
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
 
@@ -38,7 +39,7 @@ import numpy.typing as npt
 from service import response
 from service.accuracy import AccuracyConfig, AccuracyTracker, Job, PredictionBatch, offline_figures
 from service.batching import BatchOutput, MicroBatcher, Ticket
-from service.conflicts import find_conflicts
+from service.conflicts import Conflict, find_conflicts
 from service.decode import Decoded, decode
 from service.drive_side import mirror_rasters_inplace, mirror_states, needs_mirror
 from service.errors import MapVersionMismatch, RequestInvalid, TooLarge, Unavailable, UnknownSite
@@ -47,7 +48,7 @@ from service.maps import SiteMap, load_maps_dir
 from service.metrics import ServiceMetrics
 from service.model import LoadedModel, ModelError, load_model
 from service.raster import RasterSpec, prepare_site, rasterize_batch
-from service.render import draw_modes, encode_png
+from service.render import WindowConflict, WindowVehicle, draw_modes, draw_site_window, encode_png
 from service.schemas import ConflictsRequest, ObservationsRequest, PredictRequest
 from service.settings import Settings
 from service.shadow import ShadowJob, ShadowRunner
@@ -90,6 +91,13 @@ def _libc_trim() -> Any:
 
 
 _MALLOC_TRIM = _libc_trim()
+
+
+def _when(t_s: float) -> str:
+    """A render's time: UTC when ``t`` looks like Unix time, else seconds."""
+    if 0 <= t_s < 4e9:
+        return datetime.fromtimestamp(t_s, UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+    return f"{t_s:.1f} s"
 
 
 def release_memory() -> None:
@@ -502,6 +510,49 @@ class Predictor:
         prepared.geojson = geojson
         return await self._in_pool(self._finish_conflicts, prepared, out)
 
+    async def render_site(self, site_id: str, x_m: float | None = None, y_m: float | None = None,
+                          size_m: float | None = None, size_px: int = 900,
+                          safety_distance_m: float | None = None) -> bytes:
+        """``GET /v1/sites/{site_id}/render``: PNG of a site window with every live streamed vehicle, its modes and
+        the conflicts between them. Without a centre the window frames the live vehicles (the whole site when
+        there are none)."""
+        req = self._stream_request(site_id, "local", True, None, ConflictsRequest, safety_distance_m=safety_distance_m)
+        site = self._site(site_id)
+        if not req.agents:
+            return await self._in_pool(self._draw_window, site, x_m, y_m, size_m, size_px, [], [], None)
+        prepared, out = await self._run(req, None, "conflicts")
+        return await self._in_pool(self._finish_site_render, prepared, out, x_m, y_m, size_m, size_px)
+
+    def _finish_site_render(self, prepared: Prepared, out: BatchOutput, x_m: float | None, y_m: float | None,
+                            size_m: float | None, size_px: int) -> bytes:
+        dec = self._decode(prepared, out)
+        found, paths, probs, drivable = self._ranked_conflicts(prepared, dec)
+        ids = prepared.agent_ids
+        vehicles = [WindowVehicle(agent_id=ids[i], pose=(float(prepared.poses[i, 0]), float(prepared.poses[i, 1]),
+                                                         float(prepared.poses[i, 2])),
+                                  size_m=prepared.intake.sizes_m[i], paths=paths[i], probabilities=probs[i].tolist(),
+                                  drivable=drivable[i].tolist()) for i in range(len(ids))]
+        conflicts = [WindowConflict(agent_ids=(ids[c.a], ids[c.b]), probability=c.probability, a_xy=c.a_xy,
+                                    b_xy=c.b_xy) for c in found]
+        return self._draw_window(prepared.site, x_m, y_m, size_m, size_px, vehicles, conflicts,
+                                 float(prepared.intake.t_newest.max()))
+
+    def _draw_window(self, site: SiteMap, x_m: float | None, y_m: float | None, size_m: float | None, size_px: int,
+                     vehicles: list[WindowVehicle], conflicts: list[WindowConflict], t_newest: float | None) -> bytes:
+        if vehicles:
+            pts = np.concatenate([np.array([v.pose[:2] for v in vehicles]),
+                                  *[v.paths.reshape(-1, 2) for v in vehicles]])
+            lo, hi = pts.min(axis=0), pts.max(axis=0)
+        else:
+            lo, hi = np.array(site.bounds_m[:2]), np.array(site.bounds_m[2:])
+        cx = x_m if x_m is not None else float((lo[0] + hi[0]) / 2)
+        cy = y_m if y_m is not None else float((lo[1] + hi[1]) / 2)
+        side = size_m if size_m is not None else max(100.0, float((hi - lo).max()) + 60.0)
+        md = self.gen.model.metadata
+        legend = {"site": site.site_id, "model": f"{md.name} {md.version}", "vehicles": str(len(vehicles)),
+                  "conflicts": str(len(conflicts)), "t": _when(t_newest) if t_newest is not None else ""}
+        return encode_png(draw_site_window(site, (cx, cy), side, size_px, vehicles, conflicts, legend))
+
     async def render(self, body: bytes, info: dict[str, Any] | None = None) -> bytes:
         """``POST /v1/render``: JSON body with one agent → PNG bytes."""
         prepared, out = await self._run(body, info, "render")
@@ -741,16 +792,24 @@ class Predictor:
         default = self.settings.conflict_safety_distance_m
         return np.array([by_type.get(v or "unknown", default) for v in vehicle_types], dtype=np.float64)
 
-    def _finish_conflicts(self, prepared: Prepared, out: BatchOutput) -> bytes:
-        dec = self._decode(prepared, out)
+    def _ranked_conflicts(self, prepared: Prepared, dec: Decoded) -> tuple[
+            list[Conflict], npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+        """The request's conflicts, and its modes by rank: site paths (N, M, H, 2), probabilities, drivable (N, M)."""
         req = prepared.request
-        requested = getattr(req, "safety_distance_m", None)
         order = response.mode_order(dec)
         paths = np.take_along_axis(dec.site_paths, order[:, :, None, None], axis=1)
         probs = np.take_along_axis(dec.probability, order, axis=1)
+        drivable = np.take_along_axis(dec.drivable, order, axis=1)
         found = find_conflicts(paths, probs, prepared.poses, np.asarray(prepared.intake.sizes_m, dtype=np.float64),
                                prepared.intake.t_newest, prepared.gen.model.metadata.step_s,
-                               self.safety_distances([a.vehicle_type for a in req.agents], requested))
+                               self.safety_distances([a.vehicle_type for a in req.agents],
+                                                     getattr(req, "safety_distance_m", None)))
+        return found, paths, probs, drivable
+
+    def _finish_conflicts(self, prepared: Prepared, out: BatchOutput) -> bytes:
+        dec = self._decode(prepared, out)
+        requested = getattr(prepared.request, "safety_distance_m", None)
+        found, _, _, _ = self._ranked_conflicts(prepared, dec)
         ids = prepared.agent_ids
         doc = {"site_id": prepared.site.site_id, "map_version": prepared.site.map_version,
                "model": prepared.gen.model_ref, "safety_distance_m": requested,
@@ -765,6 +824,9 @@ class Predictor:
         dec = self._decode(prepared, out)
         self._add_filter_warnings(prepared, dec.all_failed)
         raster = prepared.rasters[0][:, ::-1] if prepared.mirrored else prepared.rasters[0]  # the real world, unmirrored
+        md = prepared.gen.model.metadata
+        legend = {"agent_id": prepared.agent_ids[0], "site": prepared.site.site_id,
+                  "model": f"{md.name} {md.version}", "t": _when(float(prepared.intake.t_newest[0]))}
         img = draw_modes(np.ascontiguousarray(raster), prepared.gen.spec, dec.agent_paths[0], dec.probability[0].tolist(),
-                         dec.drivable[0].tolist())
+                         dec.drivable[0].tolist(), legend=legend)
         return encode_png(img)

@@ -395,7 +395,7 @@ def test_render_png(client: AppClient) -> None:
     import cv2
 
     img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
-    assert img.shape == (128, 128, 3)
+    assert img.shape == (128, 128 + 240, 3)  # the raster 4x, then the legend panel
     d = _detail(client.post("/v1/render", body([road_agent("a", 0.0), road_agent("b", 10.0)])))
     assert d[0]["loc"] == ["body", "agents"]
 

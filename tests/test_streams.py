@@ -114,6 +114,15 @@ def test_endpoints_in_process(tmp_path: Path) -> None:
         assert wgs["frame"] == "wgs84" and "lon" in wgs["predictions"][0]["modes"][0]["trajectory"][0]
         conf = client.get("/v1/sites/demo-pit/conflicts?safety_distance_m=5").json()
         assert [c["agent_ids"] for c in conf["conflicts"]] == [["east-1", "west-2"]]
+        png = client.get("/v1/sites/demo-pit/render?size_px=400")
+        assert png.status_code == 200 and png.headers["content-type"] == "image/png"
+        import cv2
+
+        img = cv2.imdecode(np.frombuffer(png.content, np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape == (400, 400 + 280, 3)  # the window, then the legend panel
+        window = img[:, :400]
+        assert (np.abs(window.astype(int) - window[..., ::-1].astype(int)).sum(-1) > 60).sum() > 200  # coloured modes
+        assert client.get("/v1/sites/demo-pit/render?size_px=100").status_code == 422
         # errors: the same rules as /predict, with the observation's index
         bad = client.post("/v1/sites/demo-pit/observations", json.dumps(
             {"observations": [{"agent_id": "a", "t": T0, "lon": 117.0, "lat": 28.0}]}).encode())

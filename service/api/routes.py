@@ -130,6 +130,31 @@ def add_routes(app: FastAPI) -> None:
         data = await predictor.conflicts_site(site_id, safety_distance_m, map_version, request.scope.get("mmp"), geo)
         return Response(data, media_type=GEOJSON_MEDIA_TYPE if geo else "application/json")
 
+    @app.get(
+        "/v1/sites/{site_id}/render",
+        summary="PNG of a site window: every live streamed vehicle, its modes and the conflicts",
+        response_class=Response,
+        responses={200: {"content": {"image/png": {}}, "description": "RGB PNG, north up, with a legend panel."},
+                   **PREDICT_ERRORS},
+        tags=["streams"],
+    )
+    async def site_render(
+        site_id: str, request: Request,
+        x_m: Annotated[float | None, Query(ge=-1e6, le=1e6, description="Window centre, site frame x, metres "
+                                           "(default: the live vehicles' centre).")] = None,
+        y_m: Annotated[float | None, Query(ge=-1e6, le=1e6, description="Window centre, site frame y, metres.")] = None,
+        size_m: Annotated[float | None, Query(gt=0.0, le=20_000.0, description="Window side, metres (default: "
+                                              "the live vehicles and their modes, 60 m margin).")] = None,
+        size_px: Annotated[int, Query(ge=200, le=2000, description="Map square side, pixels.")] = 900,
+        safety_distance_m: Annotated[float | None, Query(gt=0.0, le=200.0, description="As in /v1/conflicts.")] = None,
+    ) -> Response:
+        """What a dispatcher looks at: the site north up, each streamed vehicle's footprint and id, its modes in rank
+        colours (line width by probability, dashed when non-drivable), conflicts as red rings with their probability,
+        and a legend (site, model, time, counts, likeliest conflicts, scale bar)."""
+        predictor = await get_predictor(request)
+        png = await predictor.render_site(site_id, x_m, y_m, size_m, size_px, safety_distance_m)
+        return Response(png, media_type="image/png")
+
     @app.post(
         "/v1/render",
         summary="PNG of the raster the model saw, with the predicted modes drawn on it",
