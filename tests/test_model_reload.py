@@ -95,7 +95,7 @@ def test_reload_swaps_the_model(secured: AppClient, tmp_path: Path) -> None:
     assert p_before != p_after
     # the render draws on the new model's 48 px raster (PNG 4x: 192 px)
     png = secured.post("/v1/render", body([road_agent("a", 0.0)]), headers=AUTH)
-    assert png.status_code == 200 and int.from_bytes(png.content[16:20], "big") == 4 * 48
+    assert png.status_code == 200 and int.from_bytes(png.content[16:20], "big") == 4 * 48 + 240  # the raster 4x, then the legend
     text = secured.get("/metrics").text
     assert _model_info(text) == {sha_b: 1.0}  # the old model's series is gone
     assert 'mmp_model_reloads_total{result="ok"} 1' in text
