@@ -158,6 +158,10 @@ class ServiceMetrics:
         self.accuracy_dropped = Counter(
             r, "accuracy_dropped_total", "Predictions (or scoring jobs) the live-accuracy buffer let go unscored, by "
             "reason: queue_full, per_agent_limit, agent_limit, expired, clock_reset, unobserved, error.", ("reason",))
+        self.stream_vehicles = Gauge(r, "stream_vehicles", "Streamed vehicles in the track buffer, all sites (read at "
+                                     "scrape time).")
+        self.stream_bytes = Gauge(r, "stream_buffer_bytes", "Estimated memory of the streamed-position track buffer, "
+                                  "bytes (read at scrape time).")
         self.shadow_agents = Counter(r, "shadow_predicted_agents_total", "Agents the shadow model predicted.")
         self.shadow_skipped = Counter(r, "shadow_skipped_total", "Sampled requests the shadow model did not run, by "
                                       "reason: queue_full, spec_mismatch, error.", ("reason",))

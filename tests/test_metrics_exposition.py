@@ -44,6 +44,8 @@ GOLDEN: dict[str, tuple[str, set[str], tuple[float, ...]]] = {
     "mmp_accuracy_buffer_agents": ("gauge", set(), ()),
     "mmp_accuracy_buffer_bytes": ("gauge", set(), ()),
     "mmp_accuracy_dropped": ("counter", {"reason"}, ()),
+    "mmp_stream_vehicles": ("gauge", set(), ()),
+    "mmp_stream_buffer_bytes": ("gauge", set(), ()),
     "mmp_shadow_predicted_agents": ("counter", set(), ()),
     "mmp_shadow_skipped": ("counter", {"reason"}, ()),
     "mmp_shadow_model_info": ("gauge", {"name", "version", "sha256"}, ()),
@@ -83,6 +85,8 @@ def _record_one_of_each(m: ServiceMetrics) -> None:
     m.accuracy_agents.set(10)
     m.accuracy_bytes.set(20_000)
     m.accuracy_dropped.inc(reason="expired")
+    m.stream_vehicles.set(3)
+    m.stream_bytes.set(1200)
     m.shadow_agents.inc()
     m.shadow_skipped.inc(reason="queue_full")
     m.shadow_model_info.set(1, name="cand", version="3", sha256="cd" * 32)

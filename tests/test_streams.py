@@ -60,7 +60,7 @@ def test_ttl_and_vehicle_cap(demo_site: Any) -> None:
     assert [a for a, _ in buf.live("demo-pit")] == ["b", "c", "d"]  # 'a', the least recently updated, made room
     now[0] = 11.5  # b updated at 1 s, c at 2 s, d at 3 s
     assert [a for a, _ in buf.live("demo-pit")] == ["c", "d"]
-    assert buf.vehicles == 2 and buf.nbytes > 0
+    assert buf.vehicles == 2 and buf.nbytes == 2 * (400 + 48)
 
 
 def test_heading_and_speed_are_derived_when_absent() -> None:

@@ -200,6 +200,8 @@ def add_routes(app: FastAPI) -> None:
             queued, admitted = st.predictor.load()  # a swapped-out model still draining included
             st.metrics.queue_depth.set(queued)
             st.metrics.preparing.set(admitted - queued)
+            st.metrics.stream_vehicles.set(st.predictor.streams.vehicles)
+            st.metrics.stream_bytes.set(st.predictor.streams.nbytes)
         st.metrics.ready.set(1 if st.readiness()[0] else 0)
         return Response(st.metrics.render(), media_type=METRICS_CONTENT_TYPE)
 
