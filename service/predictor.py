@@ -169,7 +169,8 @@ class Prepared:
     poses: npt.NDArray[np.float64]  # (N, 3) site frame x_m, y_m, heading_rad
     rasters: npt.NDArray[np.uint8]  # (N, S, S, 3)
     states: npt.NDArray[np.float32]  # (N, 3)
-    timings: dict[str, float] = field(default_factory=dict)
+    #: (stage, start, end) in time.perf_counter seconds, in order: the spans of optional tracing (service.tracing)
+    stages: list[tuple[str, float, float]] = field(default_factory=list)
     mirrored: bool = False  # rasters/states mirrored for the model's drive side (service.drive_side)
     geojson: bool = False  # answer as an RFC 7946 FeatureCollection (Accept: application/geo+json)
 
@@ -601,7 +602,12 @@ class Predictor:
                 info["agents"] = n
                 info["site_id"] = prepared.site.site_id
             self.metrics.request_agents.observe(n)
+            if info is not None:
+                info["_stages"] = prepared.stages  # the edge's tracing reads it after the response
             out = await batcher.infer(ticket, prepared.rasters, prepared.states)
+            t_end = time.perf_counter()
+            prepared.stages.append(("queue", t_end - out.infer_s - out.queue_s, t_end - out.infer_s))
+            prepared.stages.append(("infer", t_end - out.infer_s, t_end))
         finally:
             batcher.release(ticket)
         self.metrics.stage.observe(out.queue_s, stage="queue")
@@ -690,7 +696,8 @@ class Predictor:
         self.metrics.stage.observe(t1 - t0, stage="validate")
         self.metrics.stage.observe(t2 - t1, stage="rasterize")
         prepared = Prepared(request=req, site=site, gen=gen, agent_ids=[a.agent_id for a in req.agents], intake=agents,
-                            poses=agents.poses, rasters=rasters, states=states, mirrored=mirrored)
+                            poses=agents.poses, rasters=rasters, states=states, mirrored=mirrored,
+                            stages=[("validate", t0, t1), ("rasterize", t1, t2)])
         return prepared, ticket
 
     def prepare_sites(self, sites: dict[str, SiteMap]) -> None:
@@ -744,6 +751,7 @@ class Predictor:
         t2 = time.perf_counter()
         self.metrics.stage.observe(t1 - t0, stage="filter")
         self.metrics.stage.observe(t2 - t1, stage="serialize")
+        prepared.stages += [("filter", t0, t1), ("serialize", t1, t2)]
         self.metrics.agents.inc(len(prepared.agent_ids))
         for w in prepared.warnings:
             for item in w:

@@ -197,6 +197,17 @@ class Settings(BaseSettings):
         description="Agents waiting for the shadow model; a sampled request beyond this is skipped (counted).",
     )
 
+    # ---- tracing (service/tracing.py; needs the [tracing] extra)
+    tracing_enabled: bool = Field(
+        default=False,
+        description="OpenTelemetry tracing: a SERVER span per request continuing the caller's W3C traceparent, and a "
+        "child span per prediction stage, exported over OTLP/HTTP. Needs pip install '.[tracing]'.",
+    )
+    tracing_otlp_endpoint: str = Field(
+        default="http://localhost:4318/v1/traces", description="OTLP/HTTP traces endpoint of the collector.",
+    )
+    tracing_service_name: str = Field(default="mine-motion-prediction", description="The spans' service.name.")
+
     # ---- lifecycle
     warmup_runs: int = Field(
         default=3, ge=0, le=1000, description="Warm-up inferences (at batch 1 and at the max batch) before readiness."

@@ -119,12 +119,18 @@ class EdgeMiddleware:
             dt = time.perf_counter() - t0
             st.metrics.requests.inc(route=route, method=method, status=str(status[0]))
             st.metrics.latency.observe(dt, route=route, method=method)
+            if st.tracing is not None:
+                try:
+                    st.tracing.record(headers, method, route, status[0], t0, t0 + dt, ctx.get("_stages", ()),
+                                      {k: v for k, v in ctx.items() if not k.startswith("_")})
+                except Exception:  # tracing must never fail a request
+                    log.warning("tracing: recording a request failed", exc_info=True)
             if st.settings.access_log:
                 client = scope.get("client")
                 access_log.info("request", extra={
                     "request_id": rid, "method": method, "route": route, "path": scope.get("path"), "status": status[0],
                     "duration_ms": round(dt * 1000.0, 3), "client": f"{client[0]}:{client[1]}" if client else None,
-                    **{k: v for k, v in ctx.items() if k != "request_id"},
+                    **{k: v for k, v in ctx.items() if k != "request_id" and not k.startswith("_")},
                 })
 
     def _refuse_from_headers(self, method: str, path: str, headers: dict[bytes, bytes]) -> tuple[int, str] | None:

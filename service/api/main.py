@@ -7,6 +7,7 @@ import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
 
@@ -24,10 +25,16 @@ from service.settings import Settings
 log = logging.getLogger("service.api")
 
 
-def create_app(settings: Settings | None = None, resources: Resources | None = None) -> FastAPI:
-    """The service app. Loads ``resources`` in its lifespan unless they are given."""
+def create_app(settings: Settings | None = None, resources: Resources | None = None,
+               span_exporter: Any = None) -> FastAPI:
+    """The service app. Loads ``resources`` in its lifespan unless they are given. ``span_exporter``: where the
+    spans go when ``MMP_TRACING_ENABLED`` (default: OTLP/HTTP to ``MMP_TRACING_OTLP_ENDPOINT``)."""
     settings = settings or Settings()
     state = AppState(settings=settings, metrics=ServiceMetrics())
+    if settings.tracing_enabled:
+        from service.tracing import Tracing
+
+        state.tracing = Tracing(settings.tracing_service_name, settings.tracing_otlp_endpoint, span_exporter)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -67,6 +74,8 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
             await asyncio.to_thread(predictor.close)
             if state.reload_executor is not None:
                 state.reload_executor.shutdown(wait=False, cancel_futures=True)
+            if state.tracing is not None:
+                state.tracing.shutdown()
             log.info("stopped")
 
     app = FastAPI(

@@ -34,6 +34,7 @@ class AppState:
     last_reload: dict[str, Any] | None = None
     last_model_reload: dict[str, Any] | None = None
     reload_executor: ThreadPoolExecutor | None = field(default=None, repr=False)
+    tracing: Any = field(default=None, repr=False)  # service.tracing.Tracing when MMP_TRACING_ENABLED
 
     def begin_drain(self) -> None:
         """Readiness turns 503 'draining'; requests are still served until the server stops accepting."""
