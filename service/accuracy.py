@@ -26,7 +26,6 @@ reports beside the model's offline figures from its metadata; their ratio is ``m
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections import OrderedDict, deque
@@ -39,6 +38,7 @@ import numpy.typing as npt
 
 from service.maps import SiteMap
 from service.metrics import ServiceMetrics
+from service.worker import BackgroundWorker
 
 log = logging.getLogger(__name__)
 
@@ -219,12 +219,9 @@ class AccuracyTracker:
         self._bytes = 0
         self._windows: dict[tuple[str, str, str], _Window] = {}
         self._lock = threading.Lock()  # guards _windows and the figures read by snapshot()
-        self._queue: queue.SimpleQueue[Job | None] = queue.SimpleQueue()
-        self._queued = 0  # jobs put and not yet taken (approximate across threads; only bounds the queue)
         self._last_sweep = 0.0
-        self._thread: threading.Thread | None = None
-        self._idle = threading.Event()
-        self._idle.set()
+        self._worker: BackgroundWorker[Job] = BackgroundWorker(
+            "mmp-accuracy", self.process, lambda: metrics.accuracy_dropped.inc(reason="error"), config.queue_max)
         self.offline: dict[str, dict[str, float | None]] = {}  # sha256 → offline figures
         if start:
             self.start()
@@ -233,12 +230,9 @@ class AccuracyTracker:
 
     def submit(self, job: Job) -> bool:
         """Queue ``job`` for the tracker's thread; False (and counted) when the queue is full."""
-        if self._queued >= self.config.queue_max:
+        if not self._worker.offer(job):
             self.metrics.accuracy_dropped.inc(reason="queue_full")
             return False
-        self._queued += 1
-        self._idle.clear()
-        self._queue.put(job)
         return True
 
     def set_offline(self, sha256: str, figures: dict[str, float | None]) -> None:
@@ -258,37 +252,14 @@ class AccuracyTracker:
     # ---- the tracker's thread
 
     def start(self) -> None:
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="mmp-accuracy", daemon=True)
-            self._thread.start()
+        self._worker.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
-        if self._thread is not None:
-            self._queue.put(None)
-            self._thread.join(timeout_s)
-            self._thread = None
+        self._worker.stop(timeout_s)
 
     def wait_idle(self, timeout_s: float = 5.0) -> bool:
         """Block until every submitted job has been processed (tests, shutdown)."""
-        return self._idle.wait(timeout_s)
-
-    def _run(self) -> None:
-        from service.api.state import lower_thread_priority
-
-        lower_thread_priority()
-        while True:
-            job = self._queue.get()
-            if job is None:
-                return
-            try:
-                self.process(job)
-            except Exception:  # a scoring bug must never take the thread down
-                log.exception("live accuracy: a job failed")
-                self.metrics.accuracy_dropped.inc(reason="error")
-            finally:
-                self._queued -= 1
-                if self._queued <= 0 and self._queue.empty():
-                    self._idle.set()
+        return self._worker.wait_idle(timeout_s)
 
     def process(self, job: Job) -> None:
         """Observations first (they score older predictions), then the job's new predictions."""

@@ -15,7 +15,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr
 
@@ -91,6 +91,12 @@ _STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
 # ----------------------------------------------------------------------------- request
 
+# A position in either frame (a /predict history state, a streamed update): exactly one pair, by the request's frame.
+SiteX = Annotated[float | None, Field(ge=-MAX_ABS_XY_M, le=MAX_ABS_XY_M, description="Site frame, metres east of the site origin. Required with frame 'local', absent with 'wgs84'.")]
+SiteY = Annotated[float | None, Field(ge=-MAX_ABS_XY_M, le=MAX_ABS_XY_M, description="Site frame, metres north of the site origin. Required with frame 'local', absent with 'wgs84'.")]
+Lon = Annotated[float | None, Field(ge=-180.0, le=180.0, description="WGS84 longitude, degrees. Required with frame 'wgs84', absent with 'local'.")]
+Lat = Annotated[float | None, Field(ge=-90.0, le=90.0, description="WGS84 latitude, degrees. Required with frame 'wgs84', absent with 'local'.")]
+
 
 class State(BaseModel):
     """One observed state of a vehicle. Exactly one position pair: ``x``/``y`` (frame 'local') or ``lon``/``lat`` ('wgs84')."""
@@ -99,10 +105,10 @@ class State(BaseModel):
 
     t: float = Field(ge=-MAX_ABS_T_S, le=MAX_ABS_T_S,
                      description="Time of the state, seconds (any epoch, e.g. Unix time). Strictly increasing along the history.")
-    x: float | None = Field(default=None, ge=-MAX_ABS_XY_M, le=MAX_ABS_XY_M, description="Site frame, metres east of the site origin. Required with frame 'local', absent with 'wgs84'.")
-    y: float | None = Field(default=None, ge=-MAX_ABS_XY_M, le=MAX_ABS_XY_M, description="Site frame, metres north of the site origin. Required with frame 'local', absent with 'wgs84'.")
-    lon: float | None = Field(default=None, ge=-180.0, le=180.0, description="WGS84 longitude, degrees. Required with frame 'wgs84', absent with 'local'.")
-    lat: float | None = Field(default=None, ge=-90.0, le=90.0, description="WGS84 latitude, degrees. Required with frame 'wgs84', absent with 'local'.")
+    x: SiteX = None
+    y: SiteY = None
+    lon: Lon = None
+    lat: Lat = None
     heading: float = Field(ge=-MAX_ABS_HEADING_RAD, le=MAX_ABS_HEADING_RAD, description="Heading, radians counter-clockwise from east (site +x for 'local', true east for 'wgs84').")
     speed: float = Field(ge=0.0, le=MAX_SPEED_MPS, description=f"Speed over ground, m/s (0 to {MAX_SPEED_MPS:g}).")
     accel: float | None = Field(default=None, ge=-MAX_ABS_ACCEL_MPS2, le=MAX_ABS_ACCEL_MPS2,
@@ -165,10 +171,10 @@ class Observation(BaseModel):
     agent_id: str = Field(min_length=1, max_length=128, description="Client's id of the vehicle.")
     t: float = Field(ge=-MAX_ABS_T_S, le=MAX_ABS_T_S, description="GNSS measurement time, seconds (any epoch, the same "
                      "for every vehicle of the site, e.g. Unix time).")
-    x: float | None = Field(default=None, ge=-MAX_ABS_XY_M, le=MAX_ABS_XY_M, description="Site frame, metres east of the site origin. Required with frame 'local', absent with 'wgs84'.")
-    y: float | None = Field(default=None, ge=-MAX_ABS_XY_M, le=MAX_ABS_XY_M, description="Site frame, metres north of the site origin. Required with frame 'local', absent with 'wgs84'.")
-    lon: float | None = Field(default=None, ge=-180.0, le=180.0, description="WGS84 longitude, degrees. Required with frame 'wgs84', absent with 'local'.")
-    lat: float | None = Field(default=None, ge=-90.0, le=90.0, description="WGS84 latitude, degrees. Required with frame 'wgs84', absent with 'local'.")
+    x: SiteX = None
+    y: SiteY = None
+    lon: Lon = None
+    lat: Lat = None
     heading: float | None = Field(default=None, ge=-MAX_ABS_HEADING_RAD, le=MAX_ABS_HEADING_RAD, description="Heading, radians counter-clockwise from east (site +x for 'local', true east for 'wgs84'). Absent: the course between this vehicle's buffered positions.")
     speed: float | None = Field(default=None, ge=0.0, le=MAX_SPEED_MPS, description=f"Speed over ground, m/s (0 to {MAX_SPEED_MPS:g}). Absent: distance over time between buffered positions.")
     accuracy_m: float | None = Field(default=None, gt=0.0, le=1000.0, description="1-sigma horizontal accuracy of the position, metres (kept with the state; informational).")

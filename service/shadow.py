@@ -15,9 +15,7 @@ when it is behind, sampled requests are skipped, never waited for.
 from __future__ import annotations
 
 import logging
-import queue
 import random
-import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,6 +28,7 @@ from service.maps import SiteMap
 from service.metrics import ServiceMetrics
 from service.model import LoadedModel
 from service.raster import RasterSpec
+from service.worker import BackgroundWorker
 
 log = logging.getLogger(__name__)
 
@@ -59,11 +58,8 @@ class ShadowRunner:
         self.sample_rate = sample_rate
         self.max_queue_agents = max_queue_agents
         self._rng = random.Random(seed)
-        self._queue: queue.SimpleQueue[ShadowJob | None] = queue.SimpleQueue()
-        self._queued_agents = 0
-        self._thread: threading.Thread | None = None
-        self._idle = threading.Event()
-        self._idle.set()
+        self._worker: BackgroundWorker[ShadowJob] = BackgroundWorker(
+            "mmp-shadow", self.predict, lambda: metrics.shadow_skipped.inc(reason="error"), max_queue_agents)
         self.predicted_agents = 0
         md = model.metadata
         metrics.shadow_model_info.set(1, name=md.name, version=md.version, sha256=model.sha256)
@@ -91,48 +87,21 @@ class ShadowRunner:
         return self.sample_rate > 0.0 and (self.sample_rate >= 1.0 or self._rng.random() < self.sample_rate)
 
     def offer(self, job: ShadowJob) -> bool:
-        n = len(job.agent_ids)
-        if self._queued_agents + n > self.max_queue_agents:
+        if not self._worker.offer(job, weight=len(job.agent_ids)):
             self.metrics.shadow_skipped.inc(reason="queue_full")
             return False
-        self._queued_agents += n
-        self._idle.clear()
-        self._queue.put(job)
         return True
 
     # ---- the shadow's thread
 
     def start(self) -> None:
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="mmp-shadow", daemon=True)
-            self._thread.start()
+        self._worker.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
-        if self._thread is not None:
-            self._queue.put(None)
-            self._thread.join(timeout_s)
-            self._thread = None
+        self._worker.stop(timeout_s)
 
     def wait_idle(self, timeout_s: float = 5.0) -> bool:
-        return self._idle.wait(timeout_s)
-
-    def _run(self) -> None:
-        from service.api.state import lower_thread_priority
-
-        lower_thread_priority()
-        while True:
-            job = self._queue.get()
-            if job is None:
-                return
-            try:
-                self.predict(job)
-            except Exception:
-                log.exception("shadow model: a job failed")
-                self.metrics.shadow_skipped.inc(reason="error")
-            finally:
-                self._queued_agents -= len(job.agent_ids)
-                if self._queued_agents <= 0 and self._queue.empty():
-                    self._idle.set()
+        return self._worker.wait_idle(timeout_s)
 
     def predict(self, job: ShadowJob) -> None:
         traj, probs = self.model.run(job.rasters, job.states)

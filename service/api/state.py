@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import os
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -17,6 +15,7 @@ from service.metrics import ServiceMetrics
 from service.model import ModelError
 from service.predictor import Predictor
 from service.settings import Settings
+from service.worker import lower_thread_priority
 
 log = logging.getLogger("service.api")
 
@@ -152,11 +151,3 @@ class AppState:
 
 def _brief(ref: dict[str, Any]) -> dict[str, Any]:
     return {"name": ref["name"], "version": ref["version"], "sha256": ref["sha256"]}
-
-
-def lower_thread_priority(niceness: int = 10) -> None:
-    """Raise the calling thread's nice value (Linux schedules threads separately; elsewhere a no-op)."""
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), niceness)
-    except (AttributeError, OSError):
-        pass
