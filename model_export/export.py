@@ -47,7 +47,7 @@ def evaluation_summary(ev: dict[str, Any]) -> dict[str, Any]:
     """The part of ``python -m model_export.evaluation.evaluate``'s result that travels in the model file: Table 1 rows per
     set (test sites, real-geometry set), the target checks and the fleet-feed ratios."""
     keep = ("method", "modes", "samples", "minADE", "minFDE", "miss_rate", "over_ekf_minADE", "waymo_miss_rate_6s",
-            "soft_mAP_6s", "brier_minFDE", "ece", "junction_coverage")
+            "soft_mAP_6s", "brier_minFDE", "ece", "junction_coverage", "top1_ADE")
     out: dict[str, Any] = {"miss_threshold_m": ev.get("miss_threshold_m", 2.0), "raster_preset": ev.get("raster_preset")}
     for key in ("test", "real"):
         if key in ev:
