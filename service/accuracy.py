@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 
 MISS_THRESHOLD_M = 2.0  # final-step error above this is a miss (the offline evaluation's threshold)
 HORIZON_LABEL_EVERY_S = 2.0  # displacement histograms at 2, 4, 6 s (bounded label set)
+DRAIN_EVERY_S = 0.1  # the tracker's thread works in bursts of 0.1 s of requests (service.worker.BackgroundWorker)
 MIN_SCORED_FOR_DRIFT = 20  # the drift gauge is set once a window holds this many scored predictions
 CLOCK_RESET_S = 30.0  # a newest state this much older than one already seen restarts the agent's record
 MAX_TRACK_POINTS = 512  # observed states kept per agent (a 10 Hz feed over ~50 s)
@@ -221,7 +222,8 @@ class AccuracyTracker:
         self._lock = threading.Lock()  # guards _windows and the figures read by snapshot()
         self._last_sweep = 0.0
         self._worker: BackgroundWorker[Job] = BackgroundWorker(
-            "mmp-accuracy", self.process, lambda: metrics.accuracy_dropped.inc(reason="error"), config.queue_max)
+            "mmp-accuracy", self.process, lambda: metrics.accuracy_dropped.inc(reason="error"), config.queue_max,
+            drain_every_s=DRAIN_EVERY_S)
         self.offline: dict[str, dict[str, float | None]] = {}  # sha256 → offline figures
         if start:
             self.start()

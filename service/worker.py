@@ -11,6 +11,7 @@ import logging
 import os
 import queue
 import threading
+import time
 from collections.abc import Callable
 from typing import Generic, TypeVar
 
@@ -29,10 +30,16 @@ def lower_thread_priority(niceness: int = 10) -> None:
 class BackgroundWorker(Generic[J]):
     """Runs ``handle(job)`` for each offered job on its own thread; ``on_error`` is called (after the traceback is
     logged) when one raises, and the thread goes on. ``max_weight`` bounds the jobs waiting, each weighing what
-    :meth:`offer` says (1, or e.g. its agents)."""
+    :meth:`offer` says (1, or e.g. its agents).
 
-    def __init__(self, name: str, handle: Callable[[J], None], on_error: Callable[[], None], max_weight: int) -> None:
+    ``drain_every_s`` > 0: after a job arrives the thread waits that long, then does every job queued by then in one
+    go. Work that holds the interpreter lock then meets the request path in a few bursts instead of after every
+    request, so most requests never wait for it (the latency percentiles that matter stay where they were)."""
+
+    def __init__(self, name: str, handle: Callable[[J], None], on_error: Callable[[], None], max_weight: int,
+                 drain_every_s: float = 0.0) -> None:
         self.name = name
+        self.drain_every_s = drain_every_s
         self._handle = handle
         self._on_error = on_error
         self.max_weight = max_weight
@@ -69,16 +76,25 @@ class BackgroundWorker(Generic[J]):
     def _run(self) -> None:
         lower_thread_priority()
         while True:
-            item = self._queue.get()
-            if item is None:
-                return
-            job, weight = item
-            try:
-                self._handle(job)
-            except Exception:  # a bug in one job must never take the thread down
-                log.exception("%s: a job failed", self.name)
-                self._on_error()
-            finally:
-                self._weight -= weight
-                if self._weight <= 0 and self._queue.empty():
-                    self._idle.set()
+            first = self._queue.get()
+            batch = [first]
+            if first is not None and self.drain_every_s > 0:
+                time.sleep(self.drain_every_s)
+                while batch[-1] is not None:
+                    try:
+                        batch.append(self._queue.get_nowait())
+                    except queue.Empty:
+                        break
+            for item in batch:
+                if item is None:
+                    return
+                job, weight = item
+                try:
+                    self._handle(job)
+                except Exception:  # a bug in one job must never take the thread down
+                    log.exception("%s: a job failed", self.name)
+                    self._on_error()
+                finally:
+                    self._weight -= weight
+            if self._weight <= 0 and self._queue.empty():
+                self._idle.set()
