@@ -51,6 +51,10 @@ HORIZON_STEPS = 12
 STEP_S = 0.5
 HISTORY_STEPS = 6
 STOP_SPEED_MPS = 0.5
+#: A degraded (sparse) feed's history is cut from this many seconds more of raw track than a clean one.
+FEED_EXTRA_S = 1.0
+#: The length of a vehicle-day: times are seconds since the Unix epoch, so a day is a UTC day.
+DAY_S = 86400.0
 
 
 @dataclass
@@ -82,6 +86,15 @@ class RawSamples:
 
     def subset(self, idx: npt.NDArray[np.int64]) -> "RawSamples":
         return RawSamples({k: v[idx] for k, v in self.arrays.items()}, [self.site_ids[i] for i in idx], self.skipped)
+
+    @staticmethod
+    def concat(parts: Sequence["RawSamples"]) -> "RawSamples":
+        """The samples of ``parts`` one after the other (their skip counts added up)."""
+        skipped: Counter[str] = Counter()
+        for p in parts:
+            skipped.update(p.skipped)
+        arrays = {k: np.concatenate([p.arrays[k] for p in parts]) for k in parts[0].arrays}
+        return RawSamples(arrays, [s for p in parts for s in p.site_ids], skipped)
 
 
 def classify_manoeuvre(future_agent_m: npt.NDArray[np.float64], speeds_mps: npt.NDArray[np.float64]) -> str:
@@ -164,7 +177,7 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
             hist_cols = (t[sl], x[sl], y[sl], hd[sl], sp[sl], ac[sl], yr[sl])
             degraded = cfg.feeds.share > 0 and feed_rng.random() < cfg.feeds.share
             if degraded:  # a sparse feed needs one update period more of raw track to cover the history
-                wide = slice(int(np.searchsorted(t, ts - hist_span - 1.0 - 1e-6)), i_new + 1)
+                wide = slice(int(np.searchsorted(t, ts - hist_span - FEED_EXTRA_S - 1e-6)), i_new + 1)
                 hist_cols = degrade(t[wide], x[wide], y[wide], hd[wide], sp[wide], ac[wide], yr[wide], feed_rng,
                                     cfg.feeds, max_gap_s=cfg.max_gap_s)
             try:
@@ -241,6 +254,69 @@ def split_sites(site_ids: Sequence[str], seed: int, fractions: tuple[float, floa
     n_test = max(1, int(round(fractions[2] * n)))
     n_train = n - n_val - n_test
     return {"train": sorted(order[:n_train]), "val": sorted(order[n_train:n_train + n_val]), "test": sorted(order[n_train + n_val:])}
+
+
+def vehicle_days(cols: dict[str, npt.NDArray[Any]]) -> dict[tuple[str, int, int], tuple[float, float]]:
+    """(site_id, track_id, UTC day) → (first, last) logged time of every vehicle-day of tracks ``cols``.
+
+    A track is one vehicle's log; ``t`` is seconds since the Unix epoch, so ``floor(t / 86 400)`` is its UTC day
+    (relative times all fall in day 0). Track ids must be integers (as :func:`extract_samples` needs them)."""
+    t_all = np.asarray(cols["t"], dtype=np.float64)
+    out: dict[tuple[str, int, int], tuple[float, float]] = {}
+    for idx in _track_groups(cols):
+        t = t_all[idx]
+        site, track = str(np.asarray(cols["site_id"])[idx[0]]), int(np.asarray(cols["track_id"])[idx[0]])
+        day = np.floor(t / DAY_S).astype(np.int64)
+        starts = np.flatnonzero(np.r_[True, day[1:] != day[:-1]])
+        for a, b in zip(starts, np.r_[starts[1:], len(t)]):
+            out[(site, track, int(day[a]))] = (float(t[a]), float(t[b - 1]))
+    return out
+
+
+def split_by_time(raw: RawSamples, cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig,
+                  fractions: Sequence[float] = (0.7, 0.8)) -> tuple[dict[str, npt.NDArray[np.int64]], dict[str, Any]]:
+    """Split samples cut from ``cols`` by time within each vehicle-day (:func:`vehicle_days`), never at random.
+
+    Each vehicle-day is cut at ``fractions`` of its time span (first to last logged state): with (0.7, 0.8) its
+    first 70 % is ``train``, the next 10 % ``val`` and its last 20 % ``test``. A sample goes to the part that holds
+    every logged state its window reads — from the first state of its history span ((k−1)·step seconds, one
+    feed period more for a degraded history) to the state that closes its future — and is dropped when the
+    window straddles a cut or a midnight, so overlapping windows never leak from one part into another.
+    Returns ({split: sample indices}, a summary: the rule, vehicle-days, samples dropped at the cuts)."""
+    if len(fractions) != len(SPLITS) - 1 or not all(a < b for a, b in zip((0.0, *fractions), (*fractions, 1.0))):
+        raise ValueError(f"fractions must be {len(SPLITS) - 1} increasing values in (0, 1), got {list(fractions)}")
+    days = vehicle_days(cols)
+    cuts = {k: np.array([t0 + f * (t1 - t0) for f in fractions]) for k, (t0, t1) in days.items()}
+    times: dict[tuple[str, int], npt.NDArray[np.float64]] = {}
+    t_all = np.asarray(cols["t"], dtype=np.float64)
+    for idx in _track_groups(cols):
+        times[(str(np.asarray(cols["site_id"])[idx[0]]), int(np.asarray(cols["track_id"])[idx[0]]))] = t_all[idx]
+    a = raw.arrays
+    n = len(raw)
+    hist_span = (cfg.history_steps - 1) * cfg.step_s
+    degraded = a["degraded"].astype(bool) if "degraded" in a else np.zeros(n, dtype=bool)
+    first = a["t"] - hist_span - np.where(degraded, FEED_EXTRA_S, 0.0)
+    last = a["t"] + cfg.horizon_steps * cfg.step_s
+    part = np.full(n, -1, dtype=np.int64)
+    for i in range(n):
+        tt = times[(raw.site_ids[i], int(a["track_id"][i]))]
+        t_first = tt[min(int(np.searchsorted(tt, first[i] - 1e-6)), len(tt) - 1)]  # the oldest state read
+        t_last = tt[min(int(np.searchsorted(tt, last[i] - 1e-9)), len(tt) - 1)]  # the state closing the future
+        d0, d1 = int(np.floor(t_first / DAY_S)), int(np.floor(t_last / DAY_S))
+        if d0 != d1:
+            continue
+        c = cuts[(raw.site_ids[i], int(a["track_id"][i]), d0)]
+        p0, p1 = int(np.searchsorted(c, t_first, side="right")), int(np.searchsorted(c, t_last, side="right"))
+        if p0 == p1:
+            part[i] = p0
+    by_split = {split: np.flatnonzero(part == k) for k, split in enumerate(SPLITS)}
+    summary = {"rule": "by time within each vehicle-day (site, track, UTC day): "
+                       + ", ".join(f"{split} {lo:.0%}-{hi:.0%}" for split, lo, hi in
+                                   zip(SPLITS, (0.0, *fractions), (*fractions, 1.0)))
+                       + " of its span; windows straddling a cut or a midnight dropped",
+               "fractions": [float(f) for f in fractions], "vehicle_days": len(days),
+               "dropped_at_cuts": int((part < 0).sum())}
+    return by_split, summary
 
 
 def content_hash(paths: Sequence[Path], extra: dict[str, Any] | None = None) -> str:
@@ -330,14 +406,40 @@ def build_samples(
         strata: dict[str, str] | None = {sid: f"{sm.drive_side}/{_site_style(sm)}" for sid, sm in sites.items()} \
             if stratify else None
         splits = split_sites(list(sites), seed, strata=strata)
+    site_arr = np.asarray(raw.site_ids)
+    parts = {split: np.flatnonzero(np.isin(site_arr, splits[split])) if len(site_arr) else np.zeros(0, dtype=np.int64)
+             for split in SPLITS}
+    return write_samples(raw, parts, sites, out_dir, spec, cfg, seed=seed, dataset_hash=dataset_hash, progress=progress,
+                         site_names=splits)
+
+
+def write_samples(
+    raw: RawSamples,
+    parts: dict[str, npt.NDArray[np.int64]],
+    sites: dict[str, SiteMap],
+    out_dir: Path,
+    spec: RasterSpec,
+    cfg: ExtractConfig,
+    *,
+    seed: int = 0,
+    dataset_hash: str = "",
+    progress: bool = True,
+    site_names: dict[str, list[str]] | None = None,
+    extra_meta: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Write the samples ``parts[split]`` (indices into ``raw``) of every split to ``out_dir/<preset>/``: arrays,
+    pre-rendered rasters and ``meta.json`` (plus ``extra_meta``). Returns the meta dict.
+
+    ``site_names[split]`` lists the split's sites (the ``site`` array indexes it); default: the sites its
+    samples come from."""
     folder = out_dir / spec.name
     folder.mkdir(parents=True, exist_ok=True)
-    site_arr = np.asarray(raw.site_ids)
     counts: dict[str, Any] = {}
+    names_by_split: dict[str, list[str]] = {}
     for split in SPLITS:
-        names = splits[split]
-        idx = np.flatnonzero(np.isin(site_arr, names)) if len(site_arr) else np.zeros(0, dtype=np.int64)
-        part = raw.subset(idx)
+        part = raw.subset(parts.get(split, np.zeros(0, dtype=np.int64)))
+        names = list(site_names[split]) if site_names is not None else sorted(set(part.site_ids))
+        names_by_split[split] = names
         arrays = dict(part.arrays)
         arrays["site"] = np.asarray([names.index(s) for s in part.site_ids], dtype=np.int16)
         np.savez(str(folder / f"{split}.npz"), **arrays)  # type: ignore[arg-type]
@@ -351,13 +453,14 @@ def build_samples(
         "horizon_s": cfg.horizon_steps * cfg.step_s,
         "stride_s": cfg.stride_s,
         "seed": seed,
-        "sites": splits,
-        "drive_side": {name: sites[name].drive_side for part in splits.values() for name in part},
+        "sites": names_by_split,
+        "drive_side": {name: sites[name].drive_side for part in names_by_split.values() for name in part},
         "vehicle_types": list(VEHICLE_TYPES),
         "manoeuvres": list(MANOEUVRES),
         "counts": counts,
         "skipped": dict(raw.skipped),
         "dataset_hash": dataset_hash,
+        **(extra_meta or {}),
     }
     (folder / "meta.json").write_text(json.dumps(meta, indent=2))
     return meta

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from model_export.data.dataset import ExtractConfig, build_samples, content_hash
-from service.maps import load_maps_dir, render_bitmap
+from service.maps import SiteMap, load_maps_dir, render_bitmap
 from service.raster import DEFAULT_PRESET
 
 VERSION = "1"
@@ -60,34 +60,50 @@ def render_network_png(site: Any, tracks: dict[str, np.ndarray] | None, path: Pa
     cv2.imwrite(str(path), img)
 
 
+def simulate_maps(sites: dict[str, SiteMap], *, duration_s: float, n_vehicles: int, seed: int = 0,
+                  progress: bool = True, networks_dir: Path | None = None
+                  ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Driving on any map: the road network read from each site map (:func:`model_export.world.from_map.site_from_map`)
+    and the generator's drivers on it (:func:`model_export.world.driving.simulate_site`), ``duration_s`` seconds
+    with ``n_vehicles`` per site; the k-th site (sorted by id) is seeded ``seed + k``. Returns (the tracks
+    columns of every site, site id → :func:`~model_export.world.from_map.network_summary`); with
+    ``networks_dir``, a picture of each network and its tracks goes there (``<site_id>.png``)."""
+    from tqdm import tqdm
+
+    from model_export.world.driving import simulate_site
+    from model_export.world.from_map import network_summary, site_from_map
+
+    parts, networks = [], {}
+    for k, (sid, sm) in enumerate(tqdm(sorted(sites.items()), desc="networks + driving", unit="site",
+                                       disable=not progress)):
+        site = site_from_map(sm, seed=seed + k)
+        networks[sid] = network_summary(site.network)
+        cols = simulate_site(site, seed=seed + k, duration_s=duration_s, n_vehicles=n_vehicles)
+        if networks_dir is not None:
+            render_network_png(site, cols, networks_dir / f"{sid}.png")
+        parts.append(cols)
+    tracks = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    return tracks, networks
+
+
 def build(maps: Path, out: Path, *, duration_s: float = 900.0, n_vehicles: int = 16, seed: int = 0,
           preset: str = DEFAULT_PRESET, progress: bool = True, degraded_share: float | None = None) -> dict[str, Any]:
     """Simulate driving on every map of ``maps`` and cut an all-``test`` sample set; returns the manifest.
 
     ``degraded_share`` (default: the generator's, so the set is fed like the generated test split) of the
     histories are degraded as fleet feeds send them (:mod:`model_export.data.feeds`)."""
-    from tqdm import tqdm
-
     from model_export.data.feeds import FeedMix
     from model_export.generate import DEFAULT_DEGRADED_SHARE
-    from model_export.world.driving import simulate_site
-    from model_export.world.from_map import network_summary, site_from_map
     from model_export.world.tracks_io import read_tracks, write_tracks
 
     t0 = time.perf_counter()
     sites = load_maps_dir(maps)
     maps_out = out / "maps"
     maps_out.mkdir(parents=True, exist_ok=True)
-    parts, networks = [], {}
-    for k, (sid, sm) in enumerate(tqdm(sorted(sites.items()), desc="networks + driving", unit="site",
-                                       disable=not progress)):
+    for sid, sm in sites.items():
         shutil.copyfile(sm.source, maps_out / f"{sid}.geojson")
-        site = site_from_map(sm, seed=seed + k)
-        networks[sid] = network_summary(site.network)
-        cols = simulate_site(site, seed=seed + k, duration_s=duration_s, n_vehicles=n_vehicles)
-        render_network_png(site, cols, out / "networks" / f"{sid}.png")
-        parts.append(cols)
-    tracks = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    tracks, networks = simulate_maps(sites, duration_s=duration_s, n_vehicles=n_vehicles, seed=seed, progress=progress,
+                                     networks_dir=out / "networks")
     tracks_path = out / "tracks.parquet"
     write_tracks(tracks, tracks_path)
     loaded = load_maps_dir(maps_out)

@@ -84,6 +84,23 @@ def _breakdown(part: dict[str, Any], which: str, groups: list[str]) -> list[str]
     return lines
 
 
+BREAKDOWNS = (("Per horizon", "horizon", ["2s", "4s", "6s"]),
+              ("Per vehicle type", "vehicle", ["pickup", "dump_truck", "haul_truck"]),
+              ("Per place", "place", ["junction", "pad", "bend", "road"]),
+              ("Per input quality, as fed", "input", ["clean", "degraded"]),
+              ("Per manoeuvre", "manoeuvre", ["straight", "turns", "stops"]),
+              ("Per drive side", "drive_side", ["right", "left"]))
+
+
+def set_tables(part: dict[str, Any], level: str = "###") -> list[str]:
+    """Markdown lines of one evaluated set (:func:`model_export.evaluation.evaluate.evaluate_set`'s result): the main
+    table, then one table per breakdown under ``level`` headings."""
+    lines = _main_table(part)
+    for title, which, groups in BREAKDOWNS:
+        lines += ["", f"{level} {title} (minADE / minFDE / miss rate, samples)", ""] + _breakdown(part, which, groups)
+    return lines
+
+
 def _feeds_table(fc: dict[str, Any]) -> list[str]:
     cls = fc["classes"]
     lines = [f"{fc['samples']} windows, the same in every class.", "",
@@ -120,14 +137,7 @@ def write_report(res: dict[str, Any], out: Path) -> Path:
                   f"Sites: {', '.join(part['sites'][:12])}{' …' if len(part['sites']) > 12 else ''} ({len(part['sites'])} sites, "
                   f"{part['samples']} samples, dataset `{part['dataset_hash'][:16]}`). Places: "
                   + ", ".join(f"{k} {v}" for k, v in part["places"].items()) + ".", ""]
-        lines += _main_table(part)
-        for title, which, groups in (("Per horizon", "horizon", ["2s", "4s", "6s"]),
-                                     ("Per vehicle type", "vehicle", ["pickup", "dump_truck", "haul_truck"]),
-                                     ("Per place", "place", ["junction", "pad", "bend", "road"]),
-                                     ("Per input quality, as fed", "input", ["clean", "degraded"]),
-                                     ("Per manoeuvre", "manoeuvre", ["straight", "turns", "stops"]),
-                                     ("Per drive side", "drive_side", ["right", "left"])):
-            lines += ["", f"### {title} (minADE / minFDE / miss rate, samples)", ""] + _breakdown(part, which, groups)
+        lines += set_tables(part)
         if f"feeds_{key}" in res:
             lines += ["", "### Per input-quality class, the same windows re-fed (minADE m, × clean 2 Hz)", "",
                       "clean_2hz: the logged states on the 2 Hz grid with accel and yaw rate; 1hz: 1 Hz updates; "

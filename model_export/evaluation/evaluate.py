@@ -74,8 +74,19 @@ class Prediction:
     probs: npt.NDArray[np.float64]
 
 
+def _batches(n: int, batch: int, progress: bool, desc: str) -> Any:
+    """range(0, n, batch), under a progress bar when ``progress``."""
+    it = range(0, n, batch)
+    if not progress:
+        return it
+    from tqdm import tqdm
+
+    return tqdm(it, desc=desc, unit="batch", mininterval=1.0)
+
+
 def onnx_predict(
-    lm: "LoadedModel", ds: SampleSet, n: int | None = None, batch: int = 128, drive_side: str | None = "model"
+    lm: "LoadedModel", ds: SampleSet, n: int | None = None, batch: int = 128, drive_side: str | None = "model",
+    progress: bool = False,
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """A loaded ONNX model over the first ``n`` (default all) samples of ``ds`` → (trajectories, probabilities).
 
@@ -84,7 +95,7 @@ def onnx_predict(
     n = len(ds) if n is None else min(n, len(ds))
     mirror = ds.mirror_mask(lm.metadata.drive_side if drive_side == "model" else drive_side)
     trajs, probs = [], []
-    for i in range(0, n, batch):
+    for i in _batches(n, batch, progress, f"predict {lm.path.name}"):
         raster, state, mask = model_inputs(ds, np.arange(i, min(n, i + batch)), mirror)
         t, p = lm.session.run(["trajectories", "probabilities"], {"raster": raster, "state": state})
         trajs.append(mirror_agent_xy(t, mask) if mask is not None else t)
@@ -93,7 +104,7 @@ def onnx_predict(
 
 
 def predict_model(
-    path: Path, ds: SampleSet, batch: int = 128, drive_side: str | None = "model"
+    path: Path, ds: SampleSet, batch: int = 128, drive_side: str | None = "model", progress: bool = False
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Run a ``.onnx`` file (through the service's loader) or a torch checkpoint over ``ds``, in the real world.
 
@@ -106,7 +117,7 @@ def predict_model(
         lm = load_model(path, intra_op_threads=2)
         if lm.metadata.raster_spec != ds.spec:
             raise ValueError(f"{path}: raster spec {lm.metadata.raster_spec.name} differs from the data's {ds.spec.name}")
-        t, p = onnx_predict(lm, ds, batch=batch, drive_side=drive_side)
+        t, p = onnx_predict(lm, ds, batch=batch, drive_side=drive_side, progress=progress)
         return t.astype(np.float64), p.astype(np.float64)
     import torch
 
@@ -117,12 +128,13 @@ def predict_model(
     if cfg.raster_size_px != ds.spec.size_px:
         raise ValueError(f"{path}: trained on {cfg.raster_size_px} px rasters, the data has {ds.spec.size_px} px")
     with torch.no_grad():
-        t, p = predict(model, ds, batch=batch, drive_side=drive_side)
+        t, p = predict(model, ds, batch=batch, drive_side=drive_side, progress=progress, desc=f"predict {path.name}")
     return t.astype(np.float64), p.astype(np.float64)
 
 
 def predict(
-    model: "MTPNet", ds: SampleSet, batch: int = 256, max_samples: int | None = None, drive_side: str | None = "model"
+    model: "MTPNet", ds: SampleSet, batch: int = 256, max_samples: int | None = None, drive_side: str | None = "model",
+    progress: bool = False, desc: str = "predict",
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """Run a torch model over a split → (trajectories (N, M, H, 2) agent m, probabilities (N, M)), in the real world.
 
@@ -139,7 +151,7 @@ def predict(
     dev = next(model.parameters()).device
     trajs, probs = [], []
     with torch.no_grad():
-        for i in range(0, n, batch):
+        for i in _batches(n, batch, progress, desc):
             idx = np.arange(i, min(i + batch, n))
             r, s, mask = model_inputs(ds, idx, mirror)
             t, _, p = model(torch.from_numpy(r).to(dev), torch.from_numpy(s).to(dev))
@@ -315,12 +327,15 @@ def figures(preds: list[Prediction], ds: SampleSet, oks: dict[str, npt.NDArray[n
     return files
 
 
-def evaluate_set(ctx: SetContext, models: dict[str, Path], drive_side: str | None, fig_dir: Path | None = None
-                 ) -> dict[str, Any]:
-    """Baselines and models on one sample set → rows, breakdowns, calibration tables, figure files."""
-    preds = baselines(ctx.ds)
+def evaluate_set(ctx: SetContext, models: dict[str, Path], drive_side: str | None, fig_dir: Path | None = None,
+                 given: Sequence[Prediction] = (), progress: bool = False) -> dict[str, Any]:
+    """Baselines and models on one sample set → rows, breakdowns, calibration tables, figure files.
+
+    ``given``: predictions already made on ``ctx.ds`` (e.g. a model run before another was trained), scored
+    after the baselines and before ``models``."""
+    preds = baselines(ctx.ds) + list(given)
     for name, path in models.items():
-        traj, probs = predict_model(path, ctx.ds, drive_side=drive_side)
+        traj, probs = predict_model(path, ctx.ds, drive_side=drive_side, progress=progress)
         preds.append(Prediction(name, traj, probs))
     scored = {p.method: score(p, ctx) for p in preds}
     by = {k: v["row"] for k, v in scored.items()}
@@ -328,7 +343,7 @@ def evaluate_set(ctx: SetContext, models: dict[str, Path], drive_side: str | Non
         r["over_ekf_minADE"] = r["minADE"] / by["ekf"]["minADE"]
     figs: list[str] = []
     if fig_dir is not None:
-        shown = [p for p in preds if p.method in ("ekf", *models)]
+        shown = [p for p in preds if p.method in ("ekf", *[g.method for g in given], *models)]
         figs = figures(shown, ctx.ds, {k: v["drivable"] for k, v in scored.items()}, fig_dir, prefix=ctx.name)
     return {"name": ctx.name, "samples": len(ctx.ds), "sites": ctx.site_names,
             "dataset_hash": ctx.ds.meta.get("dataset_hash", ""), "rows": list(by.values()),

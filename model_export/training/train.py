@@ -20,6 +20,9 @@ Design points:
   would put vehicles on the wrong side of the road (drive side is part of the site rules).
 * **Normalisation** (state mean/std, target scale) comes from the training split and is
   stored in the model's buffers, so the model takes raw SI inputs.
+* **Fine-tuning** (``--init CHECKPOINT``, :mod:`model_export.adapt`): the run starts from that checkpoint's
+  weights and keeps its whole config, the normalisation buffers included, so the fine-tuned model takes the
+  same inputs as the one it started from; give it a lower ``--lr`` than a run from scratch.
 * **Outputs** in ``--out``: ``log.jsonl`` (one JSON record per event/epoch), ``last.pt``
   (every epoch; model, optimizer, configs, epoch, best val) and ``best.pt`` (best val minADE).
   ``--resume`` continues from ``last.pt``.
@@ -88,6 +91,9 @@ class TrainConfig:
     raster_preset: str | None = None  # None: whatever the data folder holds; else must match
     drive_side: str | None = None  # "right"/"left": train on that traffic side, other-side sites mirrored
     device: str = "cpu"  # "cpu" or "cuda"; under torchrun one process per device (model_export.training.distributed)
+    #: Fine-tuning: start from this checkpoint's weights and keep its config — normalisation buffers, temperature,
+    #: drive side — instead of a fresh network with statistics of the training split (``--init``).
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         if self.modes < 1:
@@ -231,6 +237,24 @@ def _model_config(cfg: TrainConfig, train: SampleSet) -> ModelConfig:
     )
 
 
+def _init_model(cfg: TrainConfig, train: SampleSet) -> tuple[MTPNet, ModelConfig]:
+    """The checkpoint ``cfg.init_from`` to fine-tune: its weights and its config, checked against ``cfg`` and the data."""
+    model, mcfg, _ = load_checkpoint(str(cfg.init_from))
+    want = {"modes": cfg.modes, "width_mult": cfg.width_mult, "hidden": cfg.hidden, "horizon_steps": train.horizon_steps,
+            "step_s": float(train.meta.get("step_s", mcfg.step_s)), "raster_size_px": train.spec.size_px}
+    for k, v in want.items():
+        if getattr(mcfg, k) != v:
+            raise ValueError(f"--init {cfg.init_from}: {k} = {getattr(mcfg, k)!r}, the run needs {v!r}")
+    if mcfg.raster_preset != train.spec.name:
+        raise ValueError(f"--init {cfg.init_from}: trained on raster preset {mcfg.raster_preset!r}, {cfg.data} holds "
+                         f"{train.spec.name!r}")
+    if mcfg.drive_side is None:  # a checkpoint from before drive-side canonicalisation: it was served this side
+        mcfg.drive_side = cfg.drive_side
+    elif cfg.drive_side != mcfg.drive_side:
+        raise ValueError(f"--init {cfg.init_from}: trained for drive side {mcfg.drive_side!r}, the run asks {cfg.drive_side!r}")
+    return model, mcfg
+
+
 def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     """Train per ``cfg``; returns a summary (epochs, steps, elapsed_s, best val metrics, paths)."""
     torch.set_num_threads(cfg.threads)
@@ -317,8 +341,11 @@ def _open(cfg: TrainConfig, resume: bool, ranks: distributed.Ranks) -> _Run:
         torch.set_rng_state(extra["torch_rng"])
     else:
         torch.manual_seed(cfg.seed)
-        mcfg = _model_config(cfg, train_ds)
-        model = build_model(mcfg)
+        if cfg.init_from:
+            model, mcfg = _init_model(cfg, train_ds)
+        else:
+            mcfg = _model_config(cfg, train_ds)
+            model = build_model(mcfg)
     model.to(ranks.device)
     model.set_channels_last(cfg.channels_last)
     model.train()
@@ -501,6 +528,8 @@ def parse_args(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
                     help="train for this traffic side: samples from other-side sites are mirrored (service.drive_side)")
     ap.add_argument("--no-progress", action="store_true")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    ap.add_argument("--init", default=None, metavar="CHECKPOINT",
+                    help="fine-tune: start from this checkpoint's weights and config (normalisation kept); use a lower --lr")
     ap.add_argument("--device", choices=("cpu", "cuda"), default=d.device,
                     help="cpu (gloo under torchrun) or cuda (nccl under torchrun, one GPU per process)")
     a = ap.parse_args(argv)
@@ -527,6 +556,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
         raster_preset=a.preset,
         drive_side=a.drive_side,
         device=a.device,
+        init_from=a.init,
     )
     return cfg, bool(a.resume)
 
