@@ -18,8 +18,8 @@ import pytest
 from service_helpers import REPO, demo_maps_dir, fixture_app, free_port, road_heading, road_y, start_server, wait_ready
 
 from service.maps import load_maps_dir
-from service.streams import StreamBuffer, StreamConfig, Track, observation_columns
 from service.schemas import ObservationsRequest
+from service.streams import StreamBuffer, StreamConfig, Track, observation_columns
 
 T0 = 1_765_600_000.0
 
