@@ -454,16 +454,8 @@ class Predictor:
         cols = observation_columns(req, site)
         counts = self.streams.add(site.site_id, cols)
         if self.tracker is not None:  # the updates are ground truth for earlier predictions of these vehicles
-            ids = cols["agent_id"]
-            groups: dict[str, list[int]] = {}
-            for i, agent_id in enumerate(ids):
-                groups.setdefault(agent_id, []).append(i)
-            observed = []
-            for idx in groups.values():
-                ix = np.asarray(idx)[np.argsort(cols["t"][idx], kind="stable")]
-                observed.append((cols["t"][ix], cols["x"][ix], cols["y"][ix]))
-            vtypes = [cols["vehicle_type"][idx[-1]] or "unspecified" for idx in groups.values()]
-            self.tracker.submit(Job(site, list(groups), vtypes, observed, []))
+            ids, observed, vtypes = self.streams.positions(site.site_id, list(dict.fromkeys(cols["agent_id"])))
+            self.tracker.submit(Job(site, ids, vtypes, observed, []))
         return response.to_bytes({"site_id": site.site_id, **counts, "vehicles": len(self.streams.live(site.site_id))})
 
     def _stream_request(self, site_id: str, frame: str, filter_non_drivable: bool, map_version: str | None,

@@ -212,6 +212,17 @@ class StreamBuffer:
                 del tracks[next(iter(tracks))]
         return counts
 
+    def positions(self, site_id: str, agent_ids: list[str]) -> tuple[
+            list[str], list[tuple[Any, Any, Any]], list[str]]:
+        """Of ``agent_ids``, those buffered, their (t, x, y) in time order and vehicle types ('unspecified' when none
+        was given): what live accuracy scores earlier predictions against. The arrays are the track's own (a merge
+        replaces them, never changes them in place)."""
+        with self._lock:
+            tracks = self._sites.get(site_id, {})
+            got = [(a, tracks[a]) for a in agent_ids if a in tracks]
+        return ([a for a, _ in got], [(tr.t, tr.x, tr.y) for _, tr in got],
+                [tr.vehicle_type or "unspecified" for _, tr in got])
+
     def live(self, site_id: str) -> list[tuple[str, Track]]:
         """The site's live vehicles (stale ones dropped first), least recently updated first."""
         now = self._clock()

@@ -193,3 +193,25 @@ def test_streaming_gives_the_predictions_of_predict_with_the_same_history(tmp_pa
     finally:
         proc.terminate()
         proc.wait(30)
+
+
+def test_streamed_updates_score_the_predictions_made_from_them(tmp_path: Path) -> None:
+    """GET .../predictions answers go to live accuracy; later updates of the same vehicles score them."""
+    import time
+
+    client = fixture_app(tmp_path, demo_maps_dir(tmp_path / "maps"), accuracy_min_interval_s=0.0)
+    try:
+        for k in range(16):
+            fix = _fix("east-1", T0 + k, -150.0 + 8.0 * k, 8.0)
+            client.post("/v1/sites/demo-pit/observations", json.dumps({"observations": [fix]}).encode())
+            if 3 <= k <= 6:
+                assert client.get("/v1/sites/demo-pit/predictions").status_code == 200
+        deadline = time.monotonic() + 10
+        while True:  # predictions made at 3-6 s end at 9-12 s, all seen by 15 s
+            site = client.get("/v1/accuracy").json()["sites"][0]
+            if site["scored_predictions"] >= 4 or time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+        assert site["scored_predictions"] == 4 and site["live"]["minADE_m"] is not None
+    finally:
+        client.close()
