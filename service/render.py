@@ -81,6 +81,20 @@ class _Labels:
                 return
 
 
+_BAR_LENGTHS_M = (1000.0, 500.0, 200.0, 100.0, 50.0, 20.0, 10.0, 5.0, 2.0, 1.0, 0.5, 0.2, 0.1)
+
+
+def _scale_bar(panel: npt.NDArray[np.uint8], y: int, px_per_m: float) -> None:
+    """A scale bar at height ``y`` of a legend panel: the longest round length that fits, labelled in metres."""
+    room = panel.shape[1] - 70
+    bar_m = next((b for b in _BAR_LENGTHS_M if b * px_per_m <= room), _BAR_LENGTHS_M[-1])
+    bar = max(1, int(round(bar_m * px_per_m)))
+    cv2.line(panel, (8, y), (8 + bar, y), (0, 0, 0), 2)
+    for x in (8, 8 + bar):
+        cv2.line(panel, (x, y - 4), (x, y + 4), (0, 0, 0), 1)
+    cv2.putText(panel, f"{bar_m:g} m", (14 + bar, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+
+
 def _legend(img_h: int, spec: RasterSpec, scale: int, ranks: list[tuple[int, float, bool]],
             info: dict[str, str] | None) -> npt.NDArray[np.uint8]:
     """The panel to the right of a render: who, where, which model, when, a scale bar and the modes' key."""
@@ -99,13 +113,7 @@ def _legend(img_h: int, spec: RasterSpec, scale: int, ranks: list[tuple[int, flo
         cv2.putText(panel, label, (48, y), font, 0.4, NON_DRIVABLE_MARK if not ok else (0, 0, 0), 1, cv2.LINE_AA)
         y += 16
     y += 10
-    px_per_m = scale / spec.pixel_size_m
-    bar_m = 10.0 if 10.0 * px_per_m <= LEGEND_WIDTH_PX - 40 else 5.0
-    bar = int(round(bar_m * px_per_m))
-    cv2.line(panel, (8, y), (8 + bar, y), (0, 0, 0), 2)
-    for x in (8, 8 + bar):
-        cv2.line(panel, (x, y - 4), (x, y + 4), (0, 0, 0), 1)
-    cv2.putText(panel, f"{bar_m:g} m", (14 + bar, y + 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    _scale_bar(panel, y, scale / spec.pixel_size_m)
     y += 20
     cv2.putText(panel, "line width ~ probability", (8, y), font, 0.35, (90, 90, 90), 1, cv2.LINE_AA)
     cv2.putText(panel, "dashed + X: leaves drivable ground", (8, y + 14), font, 0.35, (90, 90, 90), 1, cv2.LINE_AA)
@@ -346,10 +354,7 @@ def draw_site_window(site_map: SiteMap, center_xy: tuple[float, float], size_m: 
         cv2.putText(panel, f"mode {rank}" + (" (likeliest)" if rank == 0 else ""), (48, y_txt), font, 0.38,
                     (0, 0, 0), 1, cv2.LINE_AA)
         y_txt += 15
-    bar_m = next(b for b in (500.0, 200.0, 100.0, 50.0, 20.0, 10.0, 5.0) if b * size_px / size_m <= LEGEND_WIDTH_PX - 20)
-    bar = int(round(bar_m * size_px / size_m))
     y_txt += 12
-    cv2.line(panel, (8, y_txt), (8 + bar, y_txt), (0, 0, 0), 2)
-    cv2.putText(panel, f"{bar_m:g} m", (12 + bar, y_txt + 4), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    _scale_bar(panel, y_txt, size_px / size_m)
     cv2.putText(panel, "north up; red ring: a conflict", (8, y_txt + 20), font, 0.35, (90, 90, 90), 1, cv2.LINE_AA)
     return np.concatenate([img, panel], axis=1)

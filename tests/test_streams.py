@@ -123,6 +123,7 @@ def test_endpoints_in_process(tmp_path: Path) -> None:
         window = img[:, :400]
         assert (np.abs(window.astype(int) - window[..., ::-1].astype(int)).sum(-1) > 60).sum() > 200  # coloured modes
         assert client.get("/v1/sites/demo-pit/render?size_px=100").status_code == 422
+        assert client.get("/v1/sites/demo-pit/render?size_m=1&size_px=200").status_code == 200  # a tiny window
         # errors: the same rules as /predict, with the observation's index
         bad = client.post("/v1/sites/demo-pit/observations", json.dumps(
             {"observations": [{"agent_id": "a", "t": T0, "lon": 117.0, "lat": 28.0}]}).encode())
