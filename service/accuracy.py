@@ -170,6 +170,14 @@ def score_prediction(p: _Pending, t: npt.NDArray[np.float64], x: npt.NDArray[np.
                  horizon_errors=horizons)
 
 
+#: The figures /v1/accuracy reports (live and offline) → the evaluation's row key of each.
+FIGURES = {"minADE_m": "minADE", "minFDE_m": "minFDE", "miss_rate": "miss_rate", "top1_ADE_m": "top1_ADE"}
+
+
+def _no_figures() -> dict[str, float | None]:
+    return dict.fromkeys(FIGURES)
+
+
 class _Window:
     """The last ``size`` scored predictions of one (site, model, file)."""
 
@@ -185,7 +193,7 @@ class _Window:
 
     def figures(self) -> dict[str, float | None]:
         if not self.rows:
-            return {"minADE_m": None, "minFDE_m": None, "miss_rate": None, "top1_ADE_m": None}
+            return _no_figures()
         a = np.array(self.rows)
 
         def mean(col: npt.NDArray[np.float64]) -> float | None:
@@ -196,16 +204,22 @@ class _Window:
                 "top1_ADE_m": mean(a[:, 1])}
 
 
+def _drift(w: _Window, offline: dict[str, float | None]) -> float | None:
+    """Live minADE over offline minADE, once the window holds MIN_SCORED_FOR_DRIFT predictions."""
+    off = offline.get("minADE_m")
+    live = w.figures()["minADE_m"] if len(w.rows) >= MIN_SCORED_FOR_DRIFT else None
+    return live / off if off and live is not None else None
+
+
 def offline_figures(evaluation: dict[str, Any], modes: int) -> dict[str, float | None]:
     """The model's own row from its metadata's evaluation: the mine's held-out set (``mine``, written by
     ``python -m model_export.adapt``) when present, else the generated test split (``test``)."""
-    keys = {"minADE_m": "minADE", "minFDE_m": "minFDE", "miss_rate": "miss_rate", "top1_ADE_m": "top1_ADE"}
     for set_name in ("mine", "test"):
         rows = (evaluation.get(set_name) or {}).get("rows") or []
         for r in rows:
             if r.get("method") not in _BASELINES and r.get("modes") == modes:
-                return {k: (float(r[v]) if isinstance(r.get(v), (int, float)) else None) for k, v in keys.items()}
-    return {k: None for k in keys}
+                return {k: (float(r[v]) if isinstance(r.get(v), (int, float)) else None) for k, v in FIGURES.items()}
+    return _no_figures()
 
 
 class AccuracyTracker:
@@ -366,10 +380,9 @@ class AccuracyTracker:
             if w is None:
                 w = self._windows[key] = _Window(self.config.window)
             w.add(s)
-            off = self.offline[s.sha256].get("minADE_m")
-            live = w.figures()["minADE_m"] if len(w.rows) >= MIN_SCORED_FOR_DRIFT else None
-            if off and live is not None:
-                m.accuracy_drift.set(live / off, site=site_id, model=s.model)
+            drift = _drift(w, self.offline[s.sha256])
+            if drift is not None:
+                m.accuracy_drift.set(drift, site=site_id, model=s.model)
 
     def _bound(self, now: float) -> None:
         cfg = self.config
@@ -415,12 +428,9 @@ class AccuracyTracker:
 
     def _site_entry(self, sid: str, role: str, sha: str | None) -> dict[str, Any]:
         w = self._windows.get((sid, role, sha or ""))
-        live = w.figures() if w is not None else _Window(1).figures()
-        offline = self.offline.get(sha or "", {k: None for k in live})
-        drift = None
-        if w is not None and len(w.rows) >= MIN_SCORED_FOR_DRIFT and live["minADE_m"] is not None \
-                and offline.get("minADE_m"):
-            drift = live["minADE_m"] / offline["minADE_m"]  # type: ignore[operator]
+        live = w.figures() if w is not None else _no_figures()
+        offline = self.offline.get(sha or "", _no_figures())
+        drift = _drift(w, offline) if w is not None else None
         return {"site_id": sid, "model_sha256": sha, "scored_predictions": w.scored if w is not None else 0,
                 "window_predictions": len(w.rows) if w is not None else 0, "live": live, "offline": dict(offline),
                 "drift_ratio": drift}
