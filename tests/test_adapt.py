@@ -116,7 +116,7 @@ def test_fine_tuning_starts_from_the_checkpoint_and_keeps_its_config() -> None:
 
     from model_export.data.samples import SampleSet
     from model_export.training.network import load_checkpoint
-    from model_export.training.train import TrainConfig, _init_model
+    from model_export.training.train import TrainConfig, _inherit_drive_side, _init_model
     from service.raster import get_preset
 
     def samples(preset: str) -> SampleSet:
@@ -136,6 +136,10 @@ def test_fine_tuning_starts_from_the_checkpoint_and_keeps_its_config() -> None:
                     samples("cpu96v2"))
     with pytest.raises(ValueError, match="drive side"):
         _init_model(TrainConfig(data="d", out="o", init_from="models/default.pt", drive_side="left"), samples("cpu96v2"))
+    unsided = TrainConfig(data="d", out="o", init_from="models/default.pt")  # no --drive-side: the base's is kept
+    _inherit_drive_side(unsided)
+    assert unsided.drive_side == base_cfg.drive_side == "right"
+    _init_model(unsided, samples("cpu96v2"))
 
 
 def test_cli_refuses_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -124,10 +124,19 @@ def test_evaluate_writes_every_section(tdata: Path, tmp_path: Path) -> None:
     assert rows["mtp_m5"]["ece"] is not None and rows["ekf"]["ece"] is None
     fc = res["feeds_test"]["methods"]["ekf"]
     assert fc["clean_2hz"]["over_clean"] == pytest.approx(1.0) and fc["fleet"]["minADE"] > fc["clean_2hz"]["minADE"]
+    # the anchor error: none on the noiseless classes; the fleet feed's 1 m noise is ~1.25 m as reported (σ√(π/2)),
+    # and the EKF's filtering over the history takes some of it off
+    anchor = res["feeds_test"]["anchor"]
+    assert anchor["clean_2hz"]["reported_m"] == pytest.approx(0.0, abs=1e-6)
+    assert anchor["1hz"]["reported_m"] == pytest.approx(0.0, abs=1e-6)
+    assert 0.6 < anchor["fleet"]["reported_m"] < 2.0
+    assert anchor["fleet"]["filtered_m"] < anchor["fleet"]["reported_m"]
+    assert "newest position off the truth" in (tmp_path / "evaluation.md").read_text()
     st = res["stability"]["perturbation"]
     assert st["translate_1cm"]["endpoint_shift_median_m"] < 0.2 and 0.0 <= st["rotate_1mrad"]["top_mode_flips"] <= 1.0
     assert res["stability"]["consecutive"]["pairs"] > 10
-    assert {"test: minADE / EKF", "real: miss rate", "perturbation rotate_1mrad: top-mode flips"} <= set(res["checks"])
+    assert {"test: minADE / EKF", "real: miss rate", "perturbation rotate_1mrad: top-mode flips",
+            "test: fleet feed position floor / clean 2 Hz"} <= set(res["checks"])
     md = (tmp_path / "evaluation.md").read_text()
     for section in ("## Targets", "### Per place", "### Per input-quality class", "## Calibration", "## Stability",
                     "## Real-geometry set"):

@@ -107,6 +107,18 @@ def _feeds_table(fc: dict[str, Any]) -> list[str]:
              "| method | " + " | ".join(cls) + " |", "|---|" + "---|" * len(cls)]
     for m, d in fc["methods"].items():
         lines.append(f"| {m} | " + " | ".join(f"{d[c]['minADE']:.3f} ({d[c]['over_clean']:.2f}×)" for c in cls) + " |")
+    anchor = fc.get("anchor")
+    if anchor:
+        lines.append("| newest position off the truth, m: as reported / EKF-filtered | "
+                     + " | ".join(f"{anchor[c]['reported_m']:.3f} / {anchor[c]['filtered_m']:.3f}" for c in cls) + " |")
+        lines += ["", "Every mode starts from the newest position and the future is scored where the vehicle really "
+                  "goes, so a predictor that knew each future movement exactly, relative to the vehicle, would still "
+                  "score about the EKF-filtered figure of minADE: the floor a noisy feed sets "
+                  "(`model_export.evaluation.evaluate.anchor_errors`)."]
+        for m, d in fc["methods"].items():
+            if "fleet" in anchor and "clean_2hz" in d and m != "ekf":
+                floor = anchor["fleet"]["filtered_m"] / d["clean_2hz"]["minADE"]
+                lines.append(f"For {m}, that floor alone is {floor:.2f}× its clean 2 Hz minADE on the fleet feed.")
     return lines
 
 

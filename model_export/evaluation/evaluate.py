@@ -382,6 +382,27 @@ def feed_classes(cols: dict[str, npt.NDArray[Any]] | None, ds: SampleSet, sites:
     for d in out["methods"].values():
         for name in d:
             d[name]["over_clean"] = d[name]["minADE"] / d["clean_2hz"]["minADE"]
+    out["anchor"] = anchor_errors(sets)
+    return out
+
+
+def anchor_errors(sets: dict[str, SampleSet]) -> dict[str, dict[str, float]]:
+    """Per input-quality class: how far the newest position a prediction is drawn from lies from where the vehicle
+    really is (the clean 2 Hz class's logged position, same windows), mean metres: as reported (``reported_m``) and
+    after the EKF has filtered the whole history (``filtered_m``). Every mode starts from that point and the future is
+    scored where the vehicle really goes, so a predictor that knew each future movement exactly, relative to the
+    vehicle, would still score about ``filtered_m`` of minADE: the floor a noisy feed sets."""
+    from model_export.evaluation.baselines import ekf_filter
+
+    if "clean_2hz" not in sets:
+        return {}
+    truth = sets["clean_2hz"].arrays["pose"][:, :2].astype(np.float64)
+    out: dict[str, dict[str, float]] = {}
+    for name, fs in sets.items():
+        reported = fs.arrays["pose"][:, :2].astype(np.float64)
+        state, _, _ = ekf_filter(fs.arrays["history"].astype(np.float64))
+        out[name] = {"reported_m": float(np.hypot(*(reported - truth).T).mean()) if len(truth) else float("nan"),
+                     "filtered_m": float(np.hypot(*(state[:, :2] - truth).T).mean()) if len(truth) else float("nan")}
     return out
 
 
@@ -427,6 +448,10 @@ def checks(res: dict[str, Any], model: str) -> dict[str, Any]:
         fc = res.get(f"feeds_{key}", {}).get("methods", {}).get(model)
         if fc:
             put(f"{key}: fleet feed minADE / clean 2 Hz", fc["fleet"]["over_clean"], TARGETS["fleet_over_clean_max"])
+            anchor = res[f"feeds_{key}"].get("anchor", {}).get("fleet")
+            if anchor:  # the floor the feed's noise alone sets (anchor_errors): above the target, it cannot be met
+                put(f"{key}: fleet feed position floor / clean 2 Hz", anchor["filtered_m"] / fc["clean_2hz"]["minADE"],
+                    TARGETS["fleet_over_clean_max"])
     st = res.get("stability", {}).get("perturbation")
     if st:
         for case in ("translate_1cm", "rotate_1mrad"):

@@ -255,9 +255,17 @@ def _init_model(cfg: TrainConfig, train: SampleSet) -> tuple[MTPNet, ModelConfig
     return model, mcfg
 
 
+def _inherit_drive_side(cfg: TrainConfig) -> None:
+    """Fine-tuning without ``--drive-side`` keeps the base checkpoint's traffic side (an explicit other side is
+    refused by :func:`_init_model`)."""
+    if cfg.init_from is not None and cfg.drive_side is None:
+        cfg.drive_side = load_checkpoint(str(cfg.init_from))[1].drive_side
+
+
 def train(cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     """Train per ``cfg``; returns a summary (epochs, steps, elapsed_s, best val metrics, paths)."""
     torch.set_num_threads(cfg.threads)
+    _inherit_drive_side(cfg)
     ranks = distributed.setup(cfg.device)
     try:
         return _train(cfg, resume, ranks)
