@@ -63,6 +63,10 @@ class VehicleClass:
     brake_max_m_s2: tuple[float, float]
     jerk_max_m_s3: tuple[float, float]
     loaded_speed_factor: float = 1.0  # trucks are slower when loaded
+    #: junction turns start this many × the node radius out (1 = as tight as the class allows; larger = wider, gentler)
+    turn_sweep: tuple[float, float] = (1.0, 1.0)
+    #: share of ``accel_max`` a driver uses when pulling away and speeding up (below 0.8: a gentler driver)
+    accel_use: tuple[float, float] = (0.8, 0.8)
 
 
 VEHICLE_CLASSES: dict[str, VehicleClass] = {
@@ -97,6 +101,8 @@ class _Driver:
     cut: float  # Bézier handle factor (smaller → more corner cutting)
     p_stop: float  # probability of a full stop at a junction
     p_yield: float
+    sweep: float  # junction turns start ``sweep`` × the node radius out
+    a_use: float  # share of a_max used when speeding up
     offset_cache: dict[tuple[int, int], tuple[FloatArray, FloatArray, FloatArray]] = field(default_factory=dict)
 
 
@@ -335,8 +341,8 @@ def _transition(
     best: tuple[float, float, float, FloatArray] | None = None
     handle = drv.cut
     for f in (1.0, 1.25, 1.6, 2.0, 2.6, 3.3):
-        tin = min(r * f, 0.45 * len_in)
-        tout = min(r * f, 0.45 * len_out)
+        tin = min(r * f * drv.sweep, 0.45 * len_in)
+        tout = min(r * f * drv.sweep, 0.45 * len_out)
         p0, t0 = _lane_point(sm, drv, e_in, n_in_from, len_in - tin)
         p3, t3 = _lane_point(sm, drv, e_out, node.node_id, tout)
         for h in (handle, min(handle + 0.12, 0.6)):
@@ -584,6 +590,8 @@ class Moods:
 
 
 MOODS = Moods()
+#: per vehicle type, where its drivers' moods differ from :data:`MOODS` (none by default)
+CLASS_MOODS: dict[str, Moods] = {}
 
 
 def _mood_profile(near: npt.NDArray[np.bool_], rng: np.random.Generator, moods: Moods = MOODS
@@ -643,12 +651,13 @@ def _assemble(pieces: Sequence[_Piece], drv: _Driver, ends_at_exit: bool,
     cap_u = np.where(task_u == 2, cap[near] * drv.cls.loaded_speed_factor, cap[near])
     stops_d = {int(np.searchsorted(s_out, s_in[i])): d for i, d in stop_raw}
     if rng is not None:
-        ahead = int(MOODS.near_m / _DS_M)  # a place counts from near_m before it
+        moods = CLASS_MOODS.get(drv.cls.vehicle_type, MOODS)
+        ahead = int(moods.near_m / _DS_M)  # a place counts from near_m before it
         dec_u = decision[near].astype(np.int32)
         csum = np.concatenate([[0], np.cumsum(dec_u)])
         k = np.arange(len(dec_u))
         near_pts = (csum[np.minimum(k + ahead + 1, len(dec_u))] - csum[k]) > 0
-        mood, mood_stops = _mood_profile(near_pts, rng)
+        mood, mood_stops = _mood_profile(near_pts, rng, moods)
         cap_u = cap_u * mood
         for i, d in mood_stops:
             stops_d.setdefault(i, d)
@@ -667,7 +676,7 @@ def _assemble(pieces: Sequence[_Piece], drv: _Driver, ends_at_exit: bool,
     # forward (accelerate) and backward (brake) passes in v² form via running minima
     n = len(v)
     ii = np.arange(n) * _DS_M
-    a_f, a_b = 0.8 * drv.a_max, 0.65 * drv.b_max  # margins for the jerk-limited tracker
+    a_f, a_b = drv.a_use * drv.a_max, 0.65 * drv.b_max  # margins for the jerk-limited tracker
     w2 = v**2
     w2 = np.minimum(w2, 2 * a_f * ii + np.minimum.accumulate(w2 - 2 * a_f * ii))
     rev = w2[::-1]
@@ -752,7 +761,7 @@ def _track(
         vt = min(vp[ip], vp[min(n - 1, idx + 1)] + 0.3)
         if stops and stops[0][0] - idx < 8:
             vt = min(vt, 0.5 * math.sqrt(max(stops[0][0] - idx, 0) * _DS_M * drv.b_max))
-        a_des = max(-drv.b_max, min(drv.a_max, 0.9 * (vt - v)))
+        a_des = max(-drv.b_max, min(drv.a_max * min(1.0, drv.a_use + 0.2), 0.9 * (vt - v)))
         da = drv.j_max * dt
         a = a + max(-da, min(da, a_des - a))
         v = v + a * dt
@@ -819,6 +828,9 @@ def _draw_driver(cls: VehicleClass, rng: np.random.Generator) -> _Driver:
     def u(r: tuple[float, float]) -> float:
         return float(rng.uniform(r[0], r[1]))
 
+    def u_or_fixed(r: tuple[float, float]) -> float:  # a fixed value draws nothing: the default world is unchanged
+        return float(r[0]) if r[0] == r[1] else u(r)
+
     return _Driver(
         cls=cls,
         length_m=round(u(cls.length_m), 2),
@@ -833,6 +845,8 @@ def _draw_driver(cls: VehicleClass, rng: np.random.Generator) -> _Driver:
         cut=float(rng.uniform(0.28, 0.42)),
         p_stop=float(rng.uniform(0.1, 0.35)),
         p_yield=float(rng.uniform(0.05, 0.2)),
+        sweep=u_or_fixed(cls.turn_sweep),
+        a_use=u_or_fixed(cls.accel_use),
     )
 
 

@@ -37,44 +37,38 @@ def _ade_fde(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
     return float(err.mean()), float(err[:, -1].mean())
 
 
-def predictability(data: Path, split: str = "train", preset: str = DEFAULT_PRESET, max_samples: int | None = 20000,
-                   seed: int = 0) -> dict[str, Any]:
-    """The module docstring's figures on one split of a dataset, with the references and whether each is within
-    ±25 %."""
+def junction_mask(pose: np.ndarray, site_of: np.ndarray, maps: dict[str, Any]) -> np.ndarray:
+    """(N,) True where the sample's position lies within ``JUNCTION_REACH_M`` of a junction of the network read from
+    its site's map; ``pose`` (N, 3) site frame, ``site_of`` (N,) site ids, ``maps`` site id → SiteMap."""
     from model_export.world.from_map import network_from_drivable
-    from service.maps import load_maps_dir
 
-    ds = SampleSet.load(data / "samples" / preset, split)
-    n = len(ds)
-    idx = np.arange(n)
-    if max_samples is not None and n > max_samples:
-        idx = np.sort(np.random.default_rng(seed).choice(n, max_samples, replace=False))
-    a = {k: v[idx] for k, v in ds.arrays.items()}
-    hist, gt = a["history"].astype(np.float64), a["future"].astype(np.float64)
-    # the reference figures are for full 6-state histories: vehicles seen for less than 2.5 s are left out
-    full = a["history_len"] >= hist.shape[1]
-    hist, gt = hist[full], gt[full]
-    a = {k: v[full] for k, v in a.items()}
-    ekf = ekf_ctra(hist)
-    cv = constant_velocity(hist)
-    tr = constant_turn_rate(hist)
-    # junctions from the maps
-    maps = load_maps_dir(data / "maps")
-    names = ds.meta["sites"][split]
-    site_of = np.asarray(names)[a["site"].astype(int)] if len(names) else np.array([])
-    near = np.zeros(len(gt), dtype=bool)
-    pose = a["pose"]
-    for sid in set(site_of.tolist()):
+    near = np.zeros(len(pose), dtype=bool)
+    for sid in set(np.asarray(site_of).tolist()):
         net = network_from_drivable(maps[sid].drivable)
         junctions = np.array([n.xy_m for n in net.nodes.values() if n.kind == "junction"]).reshape(-1, 2)
-        m = site_of == sid
+        m = np.asarray(site_of) == sid
         if len(junctions):
             d = np.min(np.hypot(pose[m, None, 0] - junctions[None, :, 0], pose[m, None, 1] - junctions[None, :, 1]),
                        axis=1)
             near[m] = d <= JUNCTION_REACH_M
-    pick = (a["vehicle"] == VEHICLE_TYPES.index("pickup")) & near & (hist[:, -1, 4] > 0.5)
+    return near
 
-    def figures(keep: np.ndarray) -> dict[str, Any]:
+
+def figures(arrays: dict[str, np.ndarray], near_junction: np.ndarray) -> dict[str, Any]:
+    """The module docstring's figures on samples (the arrays of :mod:`model_export.data.samples`: ``history``,
+    ``history_len``, ``future``, ``vehicle``, optionally ``degraded``) with their junction mask (:func:`junction_mask`):
+    as fed, the clean histories alone (``clean_only``), and ``checks`` against the references (±25 %)."""
+    hist, gt = arrays["history"].astype(np.float64), arrays["future"].astype(np.float64)
+    # the reference figures are for full 6-state histories: vehicles seen for less than 2.5 s are left out
+    full = arrays["history_len"] >= hist.shape[1]
+    hist, gt, near = hist[full], gt[full], np.asarray(near_junction)[full]
+    vehicle = arrays["vehicle"][full]
+    ekf = ekf_ctra(hist)
+    cv = constant_velocity(hist)
+    tr = constant_turn_rate(hist)
+    pick = (vehicle == VEHICLE_TYPES.index("pickup")) & near & (hist[:, -1, 4] > 0.5)
+
+    def on(keep: np.ndarray) -> dict[str, Any]:
         f: dict[str, Any] = {"samples": int(keep.sum())}
         f["ekf_ade_m"], f["ekf_fde_m"] = _ade_fde(ekf[keep], gt[keep])
         f["cv_ade_m"], _ = _ade_fde(cv[keep], gt[keep])
@@ -85,11 +79,11 @@ def predictability(data: Path, split: str = "train", preset: str = DEFAULT_PRESE
             f["junction_pickup_ctrv_ade_m"], _ = _ade_fde(tr[sel], gt[sel])
         return {k: (round(v, 3) if isinstance(v, float) else v) for k, v in f.items()}
 
-    out: dict[str, Any] = {"split": split, **figures(np.ones(len(gt), dtype=bool))}
-    degraded = a["degraded"].astype(bool) if "degraded" in a else np.zeros(len(gt), dtype=bool)
+    out: dict[str, Any] = on(np.ones(len(gt), dtype=bool))
+    degraded = arrays["degraded"][full].astype(bool) if "degraded" in arrays else np.zeros(len(gt), dtype=bool)
     # the split as fed (clean and degraded histories mixed) is what the checks use; the clean histories alone
     # (the logged 10 Hz states, as the real references were recorded) are reported beside it
-    out["clean_only"] = figures(~degraded)
+    out["clean_only"] = on(~degraded)
     out["degraded_share"] = round(float(degraded.mean()), 3) if len(degraded) else 0.0
     checks = {}
     for k, ref in REFERENCE.items():
@@ -99,6 +93,24 @@ def predictability(data: Path, split: str = "train", preset: str = DEFAULT_PRESE
                          "clean_only": out["clean_only"].get(k)}
     out["checks"] = checks
     return out
+
+
+def predictability(data: Path, split: str = "train", preset: str = DEFAULT_PRESET, max_samples: int | None = 20000,
+                   seed: int = 0) -> dict[str, Any]:
+    """The module docstring's figures on one split of a dataset, with the references and whether each is within
+    ±25 %."""
+    from service.maps import load_maps_dir
+
+    ds = SampleSet.load(data / "samples" / preset, split)
+    n = len(ds)
+    idx = np.arange(n)
+    if max_samples is not None and n > max_samples:
+        idx = np.sort(np.random.default_rng(seed).choice(n, max_samples, replace=False))
+    a = {k: v[idx] for k, v in ds.arrays.items()}
+    names = ds.meta["sites"][split]
+    site_of = np.asarray(names)[a["site"].astype(int)] if len(names) else np.array([])
+    near = junction_mask(a["pose"], site_of, load_maps_dir(data / "maps"))
+    return {"split": split, **figures(a, near)}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
