@@ -15,7 +15,10 @@ from model_export.world.calibrate_behaviour import apply_overrides, calibrate, m
 def restore_driving():  # type: ignore[no-untyped-def]
     """The overrides change module state: put it back after each test."""
     classes, moods, class_moods = dict(driving.VEHICLE_CLASSES), driving.MOODS, dict(driving.CLASS_MOODS)
+    mix = dict(driving.DEFAULT_CLASS_MIX)
     yield
+    driving.DEFAULT_CLASS_MIX.clear()
+    driving.DEFAULT_CLASS_MIX.update(mix)
     driving.VEHICLE_CLASSES.clear()
     driving.VEHICLE_CLASSES.update(classes)
     driving.MOODS = moods
@@ -35,6 +38,10 @@ def test_overrides_set_the_driver_model(restore_driving) -> None:  # type: ignor
         apply_overrides({"classes": {"bulldozer": {"accel_use": [0.5, 0.6]}}})
     with pytest.raises(TypeError):
         apply_overrides({"moods": {"no_such_field": 1.0}})
+    apply_overrides({"class_mix": {"pickup": 0.5, "dump_truck": 0.2, "haul_truck": 0.3}})
+    assert driving.DEFAULT_CLASS_MIX["pickup"] == 0.5
+    with pytest.raises(ValueError, match="summing to 1"):
+        apply_overrides({"class_mix": {"pickup": 0.9, "haul_truck": 0.3}})
 
 
 def test_defaults_draw_nothing_new() -> None:

@@ -12,7 +12,8 @@ Overrides (``--set``, JSON) name the driver model's own parameters (:mod:`model_
 * ``classes``: per vehicle type, fields of :class:`~model_export.world.driving.VehicleClass`, ranges as [low, high]
   (e.g. ``accel_use``, ``turn_sweep``, ``v_turn_m_s``);
 * ``moods``: fields of :class:`~model_export.world.driving.Moods` for every driver;
-* ``class_moods``: per vehicle type, Moods fields on top of ``moods`` (``CLASS_MOODS``).
+* ``class_moods``: per vehicle type, Moods fields on top of ``moods`` (``CLASS_MOODS``);
+* ``class_mix``: the share of each vehicle type among a site's vehicles (``DEFAULT_CLASS_MIX``, summing to 1).
 
 Sample-to-sample noise is large (samples of one vehicle overlap; ±0.1 m on the junction figures between two
 100-site worlds), so compare settings on the same sites and look for changes well above it.
@@ -42,9 +43,9 @@ def apply_overrides(overrides: dict[str, Any]) -> None:
     """Set the driver model's parameters in this process (see the module docstring); unknown keys raise."""
     from model_export.world import driving
 
-    unknown = set(overrides) - {"classes", "moods", "class_moods"}
+    unknown = set(overrides) - {"classes", "moods", "class_moods", "class_mix"}
     if unknown:
-        raise ValueError(f"unknown override groups {sorted(unknown)}; known: classes, moods, class_moods")
+        raise ValueError(f"unknown override groups {sorted(unknown)}; known: classes, moods, class_moods, class_mix")
 
     def tuples(kw: dict[str, Any]) -> dict[str, Any]:
         return {k: tuple(v) if isinstance(v, list) else v for k, v in kw.items()}
@@ -53,6 +54,12 @@ def apply_overrides(overrides: dict[str, Any]) -> None:
         driving.MOODS = dataclasses.replace(driving.MOODS, **tuples(overrides["moods"]))
     for vtype, kw in overrides.get("class_moods", {}).items():
         driving.CLASS_MOODS[vtype] = dataclasses.replace(driving.MOODS, **tuples(kw))
+    if "class_mix" in overrides:
+        mix = {str(k): float(v) for k, v in overrides["class_mix"].items()}
+        if set(mix) - set(driving.VEHICLE_CLASSES) or abs(sum(mix.values()) - 1.0) > 1e-6 or min(mix.values()) < 0:
+            raise ValueError(f"class_mix {mix} must give shares ≥ 0 of {sorted(driving.VEHICLE_CLASSES)} summing to 1")
+        driving.DEFAULT_CLASS_MIX.clear()
+        driving.DEFAULT_CLASS_MIX.update(mix)
     for vtype, kw in overrides.get("classes", {}).items():
         if vtype not in driving.VEHICLE_CLASSES:
             raise ValueError(f"unknown vehicle type {vtype!r}; known: {sorted(driving.VEHICLE_CLASSES)}")
