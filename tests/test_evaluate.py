@@ -122,6 +122,10 @@ def test_evaluate_writes_every_section(tdata: Path, tmp_path: Path) -> None:
         assert 0.0 <= r["waymo_miss_rate_3s"] <= r["waymo_miss_rate_6s"] + 1e-9 or r["waymo_miss_rate_6s"] >= 0.0
         assert 0.0 <= r["soft_mAP_6s"] <= 1.0 and r["junction_samples"] > 0
     assert rows["mtp_m5"]["ece"] is not None and rows["ekf"]["ece"] is None
+    motion = rows["mtp_m5"]["ece_by_motion"]
+    assert rows["ekf"]["ece_by_motion"] is None and set(motion) == {"moving", "stationary"}
+    assert motion["moving"]["samples"] + motion["stationary"]["samples"] == rows["mtp_m5"]["samples"]
+    assert motion["moving"]["samples"] > 0 and 0.0 <= motion["moving"]["ece"] <= 1.0
     fc = res["feeds_test"]["methods"]["ekf"]
     assert fc["clean_2hz"]["over_clean"] == pytest.approx(1.0) and fc["fleet"]["minADE"] > fc["clean_2hz"]["minADE"]
     # the anchor error: none on the noiseless classes; the fleet feed's 1 m noise is ~1.25 m as reported (σ√(π/2)),

@@ -165,6 +165,9 @@ def predict(
     return np.concatenate(trajs), np.concatenate(probs)
 
 
+STATIONARY_SPEED_MPS = 0.5  # at or below this newest speed a sample counts as stationary in the ECE split
+
+
 def validation_metrics(model: "MTPNet", ds: SampleSet, batch: int = 256, max_samples: int | None = None) -> dict[str, Any]:
     """The training loop's validation: :func:`model_export.evaluation.metrics.summarise` (minADE, minFDE, miss rate,
     brier-minFDE, top-1) of :func:`predict` on (the first ``max_samples`` of) ``ds``."""
@@ -278,6 +281,16 @@ def score(pred: Prediction, ctx: SetContext) -> dict[str, Any]:
             row[f"soft_mAP_{t:g}s"] = metrics.soft_map(pred.traj, pred.probs, gt, speed, k, t, buckets=man)
     calib = metrics.top_mode_calibration(pred.traj, pred.probs, gt) if m > 1 else None
     row["ece"] = calib["ece"] if calib else None
+    # the same split by the newest speed: among a stopped vehicle's near-identical modes "the best one" is close to a
+    # coin flip, so a set with many vehicles waiting reads as miscalibrated even where the moving ones are not
+    row["ece_by_motion"] = None
+    if calib:
+        row["ece_by_motion"] = {}
+        for label, mask in (("moving", speed > STATIONARY_SPEED_MPS), ("stationary", speed <= STATIONARY_SPEED_MPS)):
+            row["ece_by_motion"][label] = {
+                "samples": int(mask.sum()),
+                "ece": metrics.top_mode_calibration(pred.traj[mask], pred.probs[mask], gt[mask])["ece"] if mask.any()
+                else None}
     has = np.zeros(n, dtype=bool)
     hit = np.zeros(n, dtype=bool)
     site_idx = ds.arrays["site"]
