@@ -165,11 +165,11 @@ def write_report(res: dict[str, Any], out: Path) -> Path:
             for m, c in res.get(key, {}).get("calibration", {}).items():
                 row: dict[str, Any] = next((r for r in res[key]["rows"] if r["method"] == m), {})
                 motion = row.get("ece_by_motion") or {}
-                split = "; " + ", ".join(f"{lab} {d['ece']:.3f} ({d['samples']} samples)" for lab, d in motion.items()
+                split = ", ".join(f"{lab} {d['ece']:.3f} ({d['samples']} samples)" for lab, d in motion.items()
                                          if d["ece"] is not None) if motion else ""
                 lines.append(f"- {m}, {SET_TITLES[key]}: ECE {c['ece']:.3f}, mean top probability "
                              f"{c['mean_top_probability']:.3f}, top mode is the best in {c['top_is_best_rate']:.3f}"
-                             + (f"; by the newest speed (stationary ≤ {STATIONARY_SPEED_MPS:g} m/s){split}" if split else ""))
+                             + (f"; by the newest speed (stationary ≤ {STATIONARY_SPEED_MPS:g} m/s): {split}" if split else ""))
         lines.append("")
     st = res.get("stability")
     if st:
