@@ -135,6 +135,9 @@ def test_evaluate_writes_every_section(tdata: Path, tmp_path: Path) -> None:
     assert anchor["1hz"]["reported_m"] == pytest.approx(0.0, abs=1e-6)
     assert 0.6 < anchor["fleet"]["reported_m"] < 2.0
     assert anchor["fleet"]["filtered_m"] < anchor["fleet"]["reported_m"]
+    floor = res["feeds_test"]["fleet_floor_over_clean"]["mtp_m5"]
+    assert floor == pytest.approx(anchor["fleet"]["filtered_m"] / res["feeds_test"]["methods"]["mtp_m5"]["clean_2hz"]["minADE"])
+    assert res["checks"]["test: fleet feed position floor / clean 2 Hz"]["value"] == floor
     assert "newest position off the truth" in (tmp_path / "evaluation.md").read_text()
     st = res["stability"]["perturbation"]
     assert st["translate_1cm"]["endpoint_shift_median_m"] < 0.2 and 0.0 <= st["rotate_1mrad"]["top_mode_flips"] <= 1.0

@@ -117,10 +117,8 @@ def _feeds_table(fc: dict[str, Any]) -> list[str]:
                   "goes, so a predictor that knew each future movement exactly, relative to the vehicle, would still "
                   "score about the EKF-filtered figure of minADE: the floor a noisy feed sets "
                   "(`model_export.evaluation.evaluate.anchor_errors`)."]
-        for m, d in fc["methods"].items():
-            if "fleet" in anchor and "clean_2hz" in d and m != "ekf":
-                floor = anchor["fleet"]["filtered_m"] / d["clean_2hz"]["minADE"]
-                lines.append(f"For {m}, that floor alone is {floor:.2f}× its clean 2 Hz minADE on the fleet feed.")
+        for m, floor in fc.get("fleet_floor_over_clean", {}).items():
+            lines.append(f"For {m}, that floor alone is {floor:.2f}× its clean 2 Hz minADE on the fleet feed.")
     return lines
 
 

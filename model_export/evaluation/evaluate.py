@@ -283,14 +283,10 @@ def score(pred: Prediction, ctx: SetContext) -> dict[str, Any]:
     row["ece"] = calib["ece"] if calib else None
     # the same split by the newest speed: among a stopped vehicle's near-identical modes "the best one" is close to a
     # coin flip, so a set with many vehicles waiting reads as miscalibrated even where the moving ones are not
-    row["ece_by_motion"] = None
-    if calib:
-        row["ece_by_motion"] = {}
-        for label, mask in (("moving", speed > STATIONARY_SPEED_MPS), ("stationary", speed <= STATIONARY_SPEED_MPS)):
-            row["ece_by_motion"][label] = {
-                "samples": int(mask.sum()),
-                "ece": metrics.top_mode_calibration(pred.traj[mask], pred.probs[mask], gt[mask])["ece"] if mask.any()
-                else None}
+    motion = {"moving": speed > STATIONARY_SPEED_MPS, "stationary": speed <= STATIONARY_SPEED_MPS}
+    row["ece_by_motion"] = {label: {"samples": int(mask.sum()), "ece": metrics.top_mode_calibration(
+        pred.traj[mask], pred.probs[mask], gt[mask])["ece"] if mask.any() else None}
+        for label, mask in motion.items()} if calib else None
     has = np.zeros(n, dtype=bool)
     hit = np.zeros(n, dtype=bool)
     site_idx = ds.arrays["site"]
@@ -396,6 +392,10 @@ def feed_classes(cols: dict[str, npt.NDArray[Any]] | None, ds: SampleSet, sites:
         for name in d:
             d[name]["over_clean"] = d[name]["minADE"] / d["clean_2hz"]["minADE"]
     out["anchor"] = anchor_errors(sets)
+    fleet = out["anchor"].get("fleet")
+    # the floor the fleet feed's position noise alone sets, over each model's clean minADE (the check and the report)
+    out["fleet_floor_over_clean"] = {m: fleet["filtered_m"] / d["clean_2hz"]["minADE"] for m, d in out["methods"].items()
+                                     if m != "ekf"} if fleet and "clean_2hz" in out["methods"].get("ekf", {}) else {}
     return out
 
 
@@ -461,10 +461,9 @@ def checks(res: dict[str, Any], model: str) -> dict[str, Any]:
         fc = res.get(f"feeds_{key}", {}).get("methods", {}).get(model)
         if fc:
             put(f"{key}: fleet feed minADE / clean 2 Hz", fc["fleet"]["over_clean"], TARGETS["fleet_over_clean_max"])
-            anchor = res[f"feeds_{key}"].get("anchor", {}).get("fleet")
-            if anchor:  # the floor the feed's noise alone sets (anchor_errors): above the target, it cannot be met
-                put(f"{key}: fleet feed position floor / clean 2 Hz", anchor["filtered_m"] / fc["clean_2hz"]["minADE"],
-                    TARGETS["fleet_over_clean_max"])
+            floor = res[f"feeds_{key}"].get("fleet_floor_over_clean", {}).get(model)
+            if floor is not None:  # the floor the feed's noise alone sets (anchor_errors): above the target, unreachable
+                put(f"{key}: fleet feed position floor / clean 2 Hz", floor, TARGETS["fleet_over_clean_max"])
     st = res.get("stability", {}).get("perturbation")
     if st:
         for case in ("translate_1cm", "rotate_1mrad"):

@@ -90,14 +90,14 @@ def calibrate(overrides: dict[str, Any], n_sites: int = 100, seed: int = CALIBRA
     from service.maps import load_maps_dir
 
     apply_overrides(overrides)  # checked here too, before any worker starts
-    folder = tempfile.mkdtemp(prefix="mmp-calibrate-")
-    jobs = [(sid, sseed, duration_s, n_vehicles, overrides, folder) for sid, sseed in site_ids(n_sites, seed)]
-    if workers <= 1:
-        res = [_site(j) for j in jobs]
-    else:
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            res = list(pool.map(_site, jobs))
-    maps = load_maps_dir(Path(folder))
+    with tempfile.TemporaryDirectory(prefix="mmp-calibrate-") as folder:
+        jobs = [(sid, sseed, duration_s, n_vehicles, overrides, folder) for sid, sseed in site_ids(n_sites, seed)]
+        if workers <= 1:
+            res = [_site(j) for j in jobs]
+        else:
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+                res = list(pool.map(_site, jobs))
+        maps = load_maps_dir(Path(folder))
     arrays = {k: np.concatenate([a[k] for _, a, _ in res]) for k in res[0][1]}
     site_of = np.concatenate([np.full(len(a["t"]), sid) for sid, a, _ in res])
     out: dict[str, Any] = {"sites": n_sites, "seed": seed, "overrides": overrides,
