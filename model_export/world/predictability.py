@@ -40,12 +40,11 @@ def _ade_fde(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
 def junction_mask(pose: np.ndarray, site_of: np.ndarray, maps: dict[str, Any]) -> np.ndarray:
     """(N,) True where the sample's position lies within ``JUNCTION_REACH_M`` of a junction of the network read from
     its site's map; ``pose`` (N, 3) site frame, ``site_of`` (N,) site ids, ``maps`` site id → SiteMap."""
-    from model_export.world.from_map import network_from_drivable
+    from model_export.evaluation.places import site_nodes
 
     near = np.zeros(len(pose), dtype=bool)
     for sid in set(np.asarray(site_of).tolist()):
-        net = network_from_drivable(maps[sid].drivable)
-        junctions = np.array([n.xy_m for n in net.nodes.values() if n.kind == "junction"]).reshape(-1, 2)
+        junctions = site_nodes(maps[sid]).junction_xy  # the evaluation's junctions: one reading of the map
         m = np.asarray(site_of) == sid
         if len(junctions):
             d = np.min(np.hypot(pose[m, None, 0] - junctions[None, :, 0], pose[m, None, 1] - junctions[None, :, 1]),
