@@ -11,8 +11,10 @@ import shapely
 from shapely.geometry import LineString, Point
 from shapely.ops import unary_union
 
+from model_export.world import driving
 from model_export.world.calibration import calibration_table, plot_calibration, render_markdown
 from model_export.world.driving import VEHICLE_CLASSES, SimulationStats, simulate_site
+from model_export.world.polyline import curvature
 from model_export.world.roadnet import Edge, Node, RoadNetwork, Site
 from model_export.world.tracks_io import TRACK_COLUMNS, read_tracks, write_tracks
 
@@ -205,3 +207,39 @@ def test_generated_site() -> None:
     assert shapely.contains_xy(site.network.drivable, cols["x_true"], cols["y_true"]).all()
     assert np.all(np.abs(cols["yaw_rate"]) <= 0.46 + 1e-6)
     assert cols["accel"].min() >= -0.9 - 1e-6 and cols["accel"].max() <= 1.7 + 1e-6
+
+
+def _piece(pts: np.ndarray) -> "driving._Piece":
+    return driving._Piece(pts, np.full(len(pts), 8.0), np.zeros(len(pts), np.int8))
+
+
+def test_plan_drops_back_and_forth_cusps() -> None:
+    """A piece that starts 2 m behind and 0.5 m beside the end of the last one (a curved lane after a pad loop)
+    leaves no cusp in the plan: its curvature stays that of a gentle lane change, not of a 0.2 m hook."""
+    drv = driving._draw_driver(VEHICLE_CLASSES["haul_truck"], np.random.default_rng(0))
+    a = np.stack([np.arange(0.0, 40.0, 0.5), np.zeros(80)], axis=1)
+    xb = np.arange(37.5, 80.0, 0.5)
+    b = np.stack([xb, np.full(len(xb), 0.5)], axis=1)
+    plan = driving._assemble([_piece(a), _piece(b)], drv, ends_at_exit=True)
+    assert np.abs(curvature(plan.pts)).max() < 0.3  # 4.2 m⁻¹ with the cusp left in
+    d = np.diff(plan.pts, axis=0)
+    assert np.all(np.einsum("ij,ij->i", d[:-1], d[1:]) > 0.0)
+    # and a plan without a back-step keeps every point
+    c = np.stack([np.arange(40.0, 80.0, 0.5), np.zeros(80)], axis=1)
+    assert len(driving._assemble([_piece(a), _piece(c)], drv, ends_at_exit=True).pts) == 160
+
+
+def test_tracker_does_not_orbit_a_hook_it_cannot_steer() -> None:
+    """A 1-m U-hook in the plan (an imported map's skeleton) is cut by a truck that cannot turn tighter than 14 m:
+    it drives on at the pace the truck can steer, instead of crawling round the hook for minutes (it did: 127 s
+    under 0.5 m/s before the speed profile capped the curvature it reads and the tracker looked past a cut hook)."""
+    drv = driving._draw_driver(VEHICLE_CLASSES["haul_truck"], np.random.default_rng(1))
+    leg_in = np.stack([np.arange(0.0, 60.0, 0.5), np.zeros(120)], axis=1)
+    th = np.linspace(-math.pi / 2, math.pi / 2, 12)
+    hook = np.stack([60.0 + np.cos(th), 1.0 + np.sin(th)], axis=1)
+    leg_out = hook[-1] + np.arange(0.5, 80.0, 0.5)[:, None] * np.array([-1.0, 0.0])  # back the way it came
+    plan = driving._assemble([_piece(leg_in), _piece(hook), _piece(leg_out)], drv, ends_at_exit=True)
+    tr = driving._track(plan, drv, 0, 5.0, int(600.0 / driving._DT_S), np.random.default_rng(2))
+    assert len(tr["x"]) * driving.OUTPUT_DT_S < 90.0  # 140 m of plan; 167 s before
+    assert (tr["speed"] < 0.5).sum() * driving.OUTPUT_DT_S <= 10.0
+

@@ -79,3 +79,15 @@ def test_geometry_stats_known_answers() -> None:
     pad = geometry_stats(box(0, 0, 200, 200))
     assert pad["area_over_30m_from_edge"] == pytest.approx(140 * 140 / 200**2, abs=0.02)  # the inner 140 m square
     assert pad["area_over_15m_from_edge"] == pytest.approx(170 * 170 / 200**2, abs=0.02)
+
+
+def test_no_vehicle_orbits_on_an_imported_map(repo_root: Path) -> None:
+    """A skeleton's hooks and a pad loop's joins once left trucks circling at walking pace for minutes (278 s on
+    this map, 16 vehicles × 300 s); now the longest stretch under 0.6 m/s is a mood's creep, well under 90 s."""
+    site = site_from_map(load_site_map(repo_root / "maps" / "demo-pit.geojson"), seed=0)
+    cols = simulate_site(site, seed=0, duration_s=300.0, n_vehicles=16, position_noise=False)
+    crawl = (cols["speed"] > 0.03) & (cols["speed"] < 0.6)
+    crawl[np.r_[True, cols["track_id"][1:] != cols["track_id"][:-1]]] = False  # runs stop at track ends
+    edges = np.flatnonzero(np.diff(np.r_[0, crawl.astype(int), 0]))
+    longest_s = float((edges[1::2] - edges[::2]).max(initial=0)) * 0.1
+    assert longest_s < 90.0, longest_s

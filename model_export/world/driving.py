@@ -8,12 +8,17 @@ Pipeline per vehicle (all in the site frame, metres / seconds / radians CCW from
 2. **Planned path** — dense polyline (``_DS_M`` spacing): edge centrelines shifted to the
    drive-side lane with a slow random drift, cubic-Bézier corner-cutting transitions in
    junctions, a ring around roundabout islands, a balloon loop (three tangent arcs) on pads.
-   Each transition is checked against the class's minimum turning radius and the drivable area.
+   Each transition is checked against the class's minimum turning radius and the drivable area;
+   where pieces join, points that step back along the path (a cusp) are dropped.
 3. **Speed profile** — ``v ≤ min(v_desired, sqrt(a_lat,max/|κ|), ω_max/|κ|, junction caps)``,
    zero at stops, then forward (acceleration) and backward (braking) passes.
 4. **Tracking** — kinematic bicycle at ``_DT_S`` = 0.05 s: pure-pursuit steering (curvature
    limited by the minimum turning radius and the yaw-rate limit), jerk-limited acceleration
-   following the profile, dwell at stops.
+   following the profile, dwell at stops. A hook tighter than the class can steer (an imported
+   map's skeleton can have them) is cut: the profile reads curvature only up to
+   ``_KAPPA_CAP_FACTOR`` / r_min, and a vehicle that makes no progress for ``_RECOVER_S`` looks
+   ``_RECOVER_AHEAD_M`` along the plan for a nearer point; after ``_STALL_S`` without progress
+   its track ends rather than orbit the hook.
 5. **Output** — 10 Hz rows; GNSS-like noise (white + drifting bias) on x/y, small noise on
    heading and speed; ``accel`` and ``yaw_rate`` are the true values.
 
@@ -36,6 +41,11 @@ from model_export.world.polyline import FloatArray, curvature, resample_arclengt
 from model_export.world.roadnet import Node, RoadNetwork, Site
 
 _DS_M = 0.5  # planned-path spacing, m
+_STALL_S = 30.0  # moving (not dwelling) this long without progress along the plan ends a track
+_RECOVER_S, _RECOVER_AHEAD_M = 2.0, 12.0  # no progress for this long: look this far along the plan for the nearest point
+_KAPPA_CAP_FACTOR = 1.5  # the speed profile reads curvature up to this × 1 / (minimum turning radius)
+_CUSP_PASSES = 8
+_CUSP_BACK_M = 0.05  # a vertex whose next step goes back more than this is a cusp (mm-scale join jitter is not)  # rounds of cusp-vertex removal when a plan is assembled
 _TANGENT_EPS = 1e-9  # length floor of the planned path's tangents (the site layout uses 1e-12)
 _DT_S = 0.05  # internal integration step, s
 _OUT_EVERY = 2  # output every 2 internal steps → 10 Hz
@@ -634,9 +644,24 @@ def _assemble(pieces: Sequence[_Piece], drv: _Driver, ends_at_exit: bool,
     for p in pieces:
         stop_raw += [(off + i, d) for i, d in p.stops]
         off += len(p.pts)
-    # drop duplicate points
+    # drop duplicate points, then the points of back-and-forth cusps (a join whose next piece starts
+    # behind the last, a loop's end blended onto a curved lane): no vehicle drives a cusp, and its huge
+    # curvature would cap the speed profile near zero
     keep = np.concatenate([[True], np.hypot(*np.diff(pts, axis=0).T) > 1e-6])
-    idx_map = np.cumsum(keep) - 1
+    kept = np.flatnonzero(keep)
+    for _ in range(_CUSP_PASSES):
+        q = pts[kept]
+        if len(q) < 3:
+            break
+        d = np.diff(q, axis=0)
+        back = np.einsum("ij,ij->i", d[:-1], d[1:]) / np.maximum(np.hypot(*d[:-1].T), 1e-9)
+        cusp = np.flatnonzero(back < -_CUSP_BACK_M) + 1  # the next step goes back along the last one
+        if not len(cusp):
+            break
+        kept = np.delete(kept, cusp[np.r_[True, np.diff(cusp) > 1]])  # non-adjacent first: one per cusp each pass
+    keep = np.zeros(len(pts), bool)
+    keep[kept] = True
+    idx_map = np.maximum(np.cumsum(keep) - 1, 0)
     pts, cap, task, decision = pts[keep], cap[keep], task[keep], decision[keep]
     stop_raw = [(int(idx_map[i]), d) for i, d in stop_raw]
     rs, s_in, s_out = resample_arclength(pts, _DS_M, round_up=False)
@@ -664,7 +689,8 @@ def _assemble(pieces: Sequence[_Piece], drv: _Driver, ends_at_exit: bool,
     stops = sorted(stops_d.items())
     kappa = np.abs(curvature(rs))
     v = np.minimum(cap_u, drv.v_des)
-    kk = np.maximum(kappa, 1e-6)
+    # a tighter kink than the class can steer is cut by the tracker (pure pursuit), not crawled through
+    kk = np.clip(kappa, 1e-6, _KAPPA_CAP_FACTOR / drv.cls.min_turn_radius_m)
     v = np.minimum(v, np.sqrt(drv.a_lat / kk))
     v = np.minimum(v, 0.95 * YAW_RATE_MAX_RAD_S / kk)
     # widen caps a little backwards/forwards (the car is 5–13 m long, reacts early)
@@ -705,6 +731,7 @@ def _track(
     v, a, kap = v0, 0.0, 0.0
     idx = i_start
     dwell = 0.0
+    idx_seen, stalled, stall_steps, recover_steps = i_start, 0, int(_STALL_S / _DT_S), int(_RECOVER_S / _DT_S)
     if stops and stops[0][0] <= i_start + 1:
         dwell = stops[0][1]
         stops.pop(0)
@@ -742,6 +769,19 @@ def _track(
                 break
         if idx >= n - 3:
             break
+        if idx > idx_seen:
+            idx_seen, stalled = idx, 0
+        else:
+            stalled += 1
+            if stalled > stall_steps:  # circling a point it cannot reach: the track ends here, not in an orbit
+                break
+            if stalled % recover_steps == 0:  # past a hook it cut: the nearest point a little further on
+                d_here = (px[idx] - x) ** 2 + (py[idx] - y) ** 2
+                j_end = min(n - 1, idx + int(_RECOVER_AHEAD_M / _DS_M))
+                d_min, j_min = min(((px[j] - x) ** 2 + (py[j] - y) ** 2, j) for j in range(idx, j_end + 1))
+                if j_min > idx and d_min < d_here:
+                    idx = idx_seen = j_min
+                    stalled = 0
         # stops
         if stops:
             si, sd = stops[0]
