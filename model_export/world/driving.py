@@ -653,8 +653,8 @@ def _assemble(pieces: Sequence[_Piece], drv: _Driver, ends_at_exit: bool,
         q = pts[kept]
         if len(q) < 3:
             break
-        d = np.diff(q, axis=0)
-        back = np.einsum("ij,ij->i", d[:-1], d[1:]) / np.maximum(np.hypot(*d[:-1].T), 1e-9)
+        step = np.diff(q, axis=0)
+        back = np.einsum("ij,ij->i", step[:-1], step[1:]) / np.maximum(np.hypot(*step[:-1].T), 1e-9)
         cusp = np.flatnonzero(back < -_CUSP_BACK_M) + 1  # the next step goes back along the last one
         if not len(cusp):
             break
