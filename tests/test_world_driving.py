@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -243,3 +244,21 @@ def test_tracker_does_not_orbit_a_hook_it_cannot_steer() -> None:
     assert len(tr["x"]) * driving.OUTPUT_DT_S < 90.0  # 140 m of plan; 167 s before
     assert (tr["speed"] < 0.5).sum() * driving.OUTPUT_DT_S <= 10.0
 
+
+
+def test_lane_drift_follows_the_class(t_site: Site) -> None:
+    """``lane_drift_m`` sets how far a driver wanders across the lane on open road (a calibration knob)."""
+    sm = driving._SiteModel(t_site)
+    eid = max(sm.edge_len, key=lambda e: sm.edge_len[e])
+    a = sm.net.edges[eid].a
+
+    def spread(drift: tuple[float, float]) -> float:
+        cls = dataclasses.replace(VEHICLE_CLASSES["pickup"], lane_drift_m=drift, drift_wavelength_m=(60.0, 60.0))
+        drv = driving._draw_driver(cls, np.random.default_rng(3))
+        piece = driving._road_piece(sm, drv, eid, a, 0.0, sm.edge_len[eid], 0, np.random.default_rng(4))
+        assert piece is not None
+        c, _, _, _ = sm.oriented(eid, a)
+        return float(np.ptp(np.hypot(*(piece.pts - c[: len(piece.pts)]).T)))
+
+    assert spread((0.0, 0.0)) < 0.05
+    assert spread((1.0, 1.5)) > 1.0

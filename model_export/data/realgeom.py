@@ -8,7 +8,7 @@ OUT`` reports on it directly.
 
     python -m model_export.mapimport mask ../shared/real-maps/jiangtong-drivable-mask.png --out /tmp/jt \\
         --site-id jiangtong --pixel-size-m 0.15 --corner=-2269.8,1103.025 --crs local --origin 117.70,29.00
-    python -m model_export.data.realgeom --maps /tmp/jt --out data/real-jiangtong --duration-s 900 --vehicles 16
+    python -m model_export.data.realgeom --maps /tmp/jt --out data/real-jiangtong --duration-s 900 --vehicles 24
     python -m model_export.evaluation.evaluate --data data/real-jiangtong --model mtp_m5=models/default.onnx --out reports/real-jiangtong
 
 Writes ``OUT/maps/`` (copies of the maps), ``OUT/tracks.parquet``, ``OUT/samples/<preset>/`` (all in ``test``),
@@ -86,7 +86,7 @@ def simulate_maps(sites: dict[str, SiteMap], *, duration_s: float, n_vehicles: i
     return tracks, networks
 
 
-def build(maps: Path, out: Path, *, duration_s: float = 900.0, n_vehicles: int = 16, seed: int = 0,
+def build(maps: Path, out: Path, *, duration_s: float = 900.0, n_vehicles: int = 24, seed: int = 0,
           preset: str = DEFAULT_PRESET, progress: bool = True, degraded_share: float | None = None) -> dict[str, Any]:
     """Simulate driving on every map of ``maps`` and cut an all-``test`` sample set; returns the manifest.
 
@@ -128,7 +128,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--maps", required=True, type=Path, help="folder of real site maps (the map contract)")
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--duration-s", type=float, default=900.0, help="simulated seconds per site")
-    ap.add_argument("--vehicles", type=int, default=16, help="vehicles per site")
+    ap.add_argument("--vehicles", type=int, default=24, help="vehicles per site")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--preset", default=DEFAULT_PRESET)
     ap.add_argument("--degraded-share", type=float, default=None,

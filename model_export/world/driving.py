@@ -44,8 +44,8 @@ _DS_M = 0.5  # planned-path spacing, m
 _STALL_S = 30.0  # moving (not dwelling) this long without progress along the plan ends a track
 _RECOVER_S, _RECOVER_AHEAD_M = 2.0, 12.0  # no progress for this long: look this far along the plan for the nearest point
 _KAPPA_CAP_FACTOR = 1.5  # the speed profile reads curvature up to this × 1 / (minimum turning radius)
-_CUSP_PASSES = 8
-_CUSP_BACK_M = 0.05  # a vertex whose next step goes back more than this is a cusp (mm-scale join jitter is not)  # rounds of cusp-vertex removal when a plan is assembled
+_CUSP_PASSES = 8  # rounds of cusp-vertex removal when a plan is assembled
+_CUSP_BACK_M = 0.05  # a vertex whose next step goes back more than this is a cusp (mm-scale join jitter is not)
 _TANGENT_EPS = 1e-9  # length floor of the planned path's tangents (the site layout uses 1e-12)
 _DT_S = 0.05  # internal integration step, s
 _OUT_EVERY = 2  # output every 2 internal steps → 10 Hz
@@ -77,6 +77,10 @@ class VehicleClass:
     turn_sweep: tuple[float, float] = (1.0, 1.0)
     #: share of ``accel_max`` a driver uses when pulling away and speeding up (below 0.8: a gentler driver)
     accel_use: tuple[float, float] = (0.8, 0.8)
+    #: amplitude of each of the two sinusoids of a road piece's slow lateral drift across the lane, m
+    lane_drift_m: tuple[float, float] = (0.15, 0.45)
+    #: their wavelength along the road, m
+    drift_wavelength_m: tuple[float, float] = (120.0, 400.0)
 
 
 VEHICLE_CLASSES: dict[str, VehicleClass] = {
@@ -310,7 +314,7 @@ def _road_piece(
     sm: _SiteModel, drv: _Driver, edge_id: int, from_node: int, s0: float, s1: float, task: int, rng: np.random.Generator
 ) -> _Piece | None:
     """The drive-side lane of ``edge_id`` between arc lengths s0 < s1 (from ``from_node``),
-    with a slow random lateral drift (0.15–0.45 m, 120–400 m wavelength) tapered to 0 at the ends."""
+    with a slow random lateral drift (the class's ``lane_drift_m`` and ``drift_wavelength_m``) tapered to 0 at the ends."""
     c, _, _, _ = sm.oriented(edge_id, from_node)
     i0, i1 = int(math.ceil(s0 / _DS_M)), int(math.floor(s1 / _DS_M))
     if i1 - i0 < 2:
@@ -322,8 +326,8 @@ def _road_piece(
     sp = np.arange(n) * _DS_M
     drift = np.zeros(n)
     for _ in range(2):
-        lam = float(rng.uniform(120.0, 400.0))
-        drift += float(rng.uniform(0.15, 0.45)) * np.sin(2 * math.pi * sp / lam + float(rng.uniform(0, 2 * math.pi)))
+        lam = float(rng.uniform(*drv.cls.drift_wavelength_m))
+        drift += float(rng.uniform(*drv.cls.lane_drift_m)) * np.sin(2 * math.pi * sp / lam + float(rng.uniform(0, 2 * math.pi)))
     taper = np.clip(np.minimum(sp, sp[-1] - sp) / 20.0, 0.0, 1.0)
     off = np.clip(base[sl] + drift * taper, lo[sl], hi[sl])
     pts = c[sl] + off[:, None] * np.stack([-t[:, 1], t[:, 0]], axis=1)
