@@ -262,3 +262,15 @@ def test_lane_drift_follows_the_class(t_site: Site) -> None:
 
     assert spread((0.0, 0.0)) < 0.05
     assert spread((1.0, 1.5)) > 1.0
+
+
+def test_open_road_hesitations_follow_p_open_slow() -> None:
+    """``Moods.p_open_slow``: open-road stretches become short hesitations; at 0 the profile is as before."""
+    near = np.zeros(4000, dtype=bool)  # 2 km of open road
+    base = driving.Moods()
+    f0, _ = driving._mood_profile(near, np.random.default_rng(7), base)
+    assert f0.min() >= base.open_road[0] - 1e-12 and f0.max() <= base.open_road[1] + 1e-12
+    f1, _ = driving._mood_profile(near, np.random.default_rng(7), dataclasses.replace(base, p_open_slow=1.0))
+    slow = f1 <= base.hesitate[1] + 1e-12
+    assert slow.mean() > 0.9  # every stretch after the first is a hesitation
+    assert f1[slow].min() >= base.hesitate[0] - 1e-12

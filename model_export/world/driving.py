@@ -584,7 +584,7 @@ def _build_plan(
 class Moods:
     """A driver is a person with moods, not a controller: along the path, stretches of ``stretch_m`` metres
     (uniform) each get a speed factor. On open road the factor is ``open_road`` (small changes of pace, so
-    through-road speeds keep their calibration); near a junction, roundabout or pad (within ``near_m`` before
+    through-road speeds keep their calibration), or with ``p_open_slow`` a hesitation over ``slow_m``; near a junction, roundabout or pad (within ``near_m`` before
     it, and in it) a stretch is cruising (``cruise``), hesitating (``p_hesitate``: ``hesitate``) or creeping
     (``p_creep``: ``creep``), and starts with a stop for no visible reason with ``p_stop`` (dwell ``stop_s``),
     after which the driver pulls away from standstill. Factors scale the speed caps; the curvature,
@@ -601,6 +601,8 @@ class Moods:
     slow_m: tuple[float, float] = (6.0, 20.0)  # hesitating and creeping are short: a yield, not a slow drive
     p_stop: float = 0.12
     stop_s: tuple[float, float] = (1.0, 6.0)
+    #: chance that an open-road stretch is a short hesitation instead (0: never, and nothing extra is drawn)
+    p_open_slow: float = 0.0
 
 
 MOODS = Moods()
@@ -621,7 +623,11 @@ def _mood_profile(near: npt.NDArray[np.bool_], rng: np.random.Generator, moods: 
         j = min(n, i + int(rng.uniform(*moods.stretch_m) / _DS_M))
         u = rng.random()
         if not near[i:j].any():
-            factor[i:j] = rng.uniform(*moods.open_road)
+            if u < moods.p_open_slow:  # slowing on open road for no visible reason: a short hesitation
+                j = min(n, i + int(rng.uniform(*moods.slow_m) / _DS_M))
+                factor[i:j] = rng.uniform(*moods.hesitate)
+            else:
+                factor[i:j] = rng.uniform(*moods.open_road)
             i = j
             continue
         if u < moods.p_creep + moods.p_hesitate:
