@@ -148,5 +148,7 @@ def test_evaluate_writes_every_section(tdata: Path, tmp_path: Path) -> None:
     for section in ("## Targets", "### Per place", "### Per input-quality class", "## Calibration", "## Stability",
                     "## Real-geometry set"):
         assert section in md
+    measured_line = md.splitlines()[2]  # when, on what, by which command: every figure below carries it
+    assert measured_line.startswith("Measured 20") and "CPU cores" in measured_line and "evaluate" in measured_line
     assert (tmp_path / "reliability.png").stat().st_size > 1000 and (tmp_path / "evaluation_table.png").is_file()
     assert json.loads((tmp_path / "evaluation.json").read_text())["checks"] == res["checks"]

@@ -126,8 +126,11 @@ def write_report(res: dict[str, Any], out: Path) -> Path:
     """``out/evaluation.md`` with ``evaluation_table.png`` and ``reliability.png``."""
     _plot_table(res, out / "evaluation_table.png")
     has_rel = _plot_reliability(res, out / "reliability.png")
-    lines = ["# Evaluation", "",
-             f"Raster `{res['raster_preset']}`; horizon 6 s at 2 Hz; models fed "
+    lines = ["# Evaluation", ""]
+    if res.get("measured"):
+        m = res["measured"]
+        lines += [f"Measured {m['date_utc']} on {m['machine']}: `{m['command']}`.", ""]
+    lines += [f"Raster `{res['raster_preset']}`; horizon 6 s at 2 Hz; models fed "
              + ("their own drive side (other-side sites mirrored, as the service does)" if res["drive_side"] == "model"
                 else f"drive side `{res['drive_side']}`") + ". "
              f"Miss = the best mode's final error > {res['miss_threshold_m']:g} m (Argoverse). Waymo miss: no mode within "

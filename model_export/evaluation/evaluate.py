@@ -481,15 +481,27 @@ def _load(data: Path, preset: str, split: str, max_samples: int | None) -> tuple
     return ds, load_maps_dir(data / "maps")
 
 
+def measured(command: str) -> dict[str, str]:
+    """When, on what and by which command a report's figures were measured (its ``measured`` line)."""
+    import datetime
+    import os
+    import platform
+
+    return {"date_utc": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+            "machine": f"{os.cpu_count()} CPU cores, {platform.machine()}, {platform.system()}", "command": command}
+
+
 def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path, max_samples: int | None = None,
              drive_side: str | None = "model", real: Path | None = None, feeds: bool = False, stability: bool = False,
-             max_feed_samples: int = 3000, candidate: str = "mtp_m5") -> dict[str, Any]:
-    """Everything of the module docstring; writes ``report_dir/evaluation.{json,md}`` and figures."""
+             max_feed_samples: int = 3000, candidate: str = "mtp_m5", command: str | None = None) -> dict[str, Any]:
+    """Everything of the module docstring; writes ``report_dir/evaluation.{json,md}`` and figures. ``command``: the
+    command line that asked for it, recorded with the date and the machine (:func:`measured`)."""
     from model_export.evaluation.eval_report import write_report
 
     report_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = report_dir / "figures"
-    res: dict[str, Any] = {"raster_preset": preset, "miss_threshold_m": metrics.MISS_THRESHOLD_M, "drive_side": drive_side,
+    res: dict[str, Any] = {"measured": measured(command or "model_export.evaluation.evaluate.evaluate(...)"),
+                           "raster_preset": preset, "miss_threshold_m": metrics.MISS_THRESHOLD_M, "drive_side": drive_side,
                            "models": {k: str(v) for k, v in models.items()}, "targets": TARGETS}
     parts = [("test", data)] + ([("real", real)] if real is not None else [])
     for key, folder in parts:
@@ -526,6 +538,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="traffic side the models are fed (other-side sites mirrored, as the service does): 'model' = "
                          "each model's own (ONNX metadata, checkpoint config); 'none' = every sample as rendered")
     args = ap.parse_args(argv)
+    import shlex
+    import sys
+
+    command = " ".join(["python -m model_export.evaluation.evaluate",
+                        *(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))])
     models: dict[str, Path] = {}
     for spec in args.model:
         name, _, path = spec.partition("=")
@@ -535,7 +552,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     side = None if args.drive_side == "none" else args.drive_side
     res = evaluate(args.data, args.preset, models, args.out, args.max_samples, drive_side=side, real=args.real,
                    feeds=args.feeds, stability=args.stability, max_feed_samples=args.max_feed_samples,
-                   candidate=args.candidate)
+                   candidate=args.candidate, command=command)
     for key in ("test", "real"):
         for r in res.get(key, {}).get("rows", []):
             print(f"{key:4s} {r['method']:18s} minADE {r['minADE']:.3f}  minFDE {r['minFDE']:.3f}  miss {r['miss_rate']:.3f}  "
