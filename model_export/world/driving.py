@@ -671,7 +671,7 @@ def _assemble(pieces: Sequence[_Piece], drv: _Driver, ends_at_exit: bool,
         kept = np.delete(kept, cusp[np.r_[True, np.diff(cusp) > 1]])  # non-adjacent first: one per cusp each pass
     keep = np.zeros(len(pts), bool)
     keep[kept] = True
-    idx_map = np.maximum(np.cumsum(keep) - 1, 0)
+    idx_map = np.cumsum(keep) - 1  # the first point is never a cusp, so every index maps to a kept one
     pts, cap, task, decision = pts[keep], cap[keep], task[keep], decision[keep]
     stop_raw = [(int(idx_map[i]), d) for i, d in stop_raw]
     rs, s_in, s_out = resample_arclength(pts, _DS_M, round_up=False)
