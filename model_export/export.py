@@ -297,7 +297,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     evaluation: dict[str, Any] = {}
     if args.evaluation and args.evaluation.exists():
         evaluation = evaluation_summary(json.loads(args.evaluation.read_text()))
-    train_extra: dict[str, Any] = {k: extra[k] for k in ("epoch", "best_val", "train_config") if k in extra}
+    # the training run: its epoch, validation, settings (with any --extra-train sources), the hash of the data it
+    # trained on (a mix has its own) and the temperature fit (T, on which validation sources)
+    train_extra: dict[str, Any] = {k: extra[k] for k in ("epoch", "best_val", "train_config", "data_hash", "calibration")
+                                   if k in extra}
     report: dict[str, Any] = {"checkpoint": str(args.checkpoint), "name": name}
     with tempfile.TemporaryDirectory() as d:
         plain = Path(d) / "plain.onnx"

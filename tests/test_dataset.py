@@ -107,3 +107,47 @@ def test_split_is_stratified_by_drive_side() -> None:
         assert any(strata[s] == "left" for s in parts[split]), split  # every split has left-hand sites
     assert split_sites(ids, seed=0, strata=strata) == parts
 
+
+
+def _tiny_set(names: list[str], sides: list[str], site_idx: list[int], fill: int, hash_: str) -> SampleSet:
+    spec = get_preset("cpu96v2")
+    n = len(site_idx)
+    arrays = {"state": np.full((n, 3), fill, np.float32), "future": np.zeros((n, 12, 2), np.float32),
+              "site": np.array(site_idx, np.int16)}
+    rasters = np.full((n, spec.size_px, spec.size_px, 3), fill, np.uint8)
+    meta = {"sites": {"train": names}, "drive_side": dict(zip(names, sides)), "dataset_hash": hash_}
+    return SampleSet("train", spec, meta, arrays, rasters)
+
+
+def test_concat_keeps_every_sample_on_its_own_site() -> None:
+    a = _tiny_set(["s0", "s1"], ["right", "left"], [0, 1, 1], fill=1, hash_="aaa")
+    b = _tiny_set(["t0", "t1", "t2"], ["left", "right", "right"], [2, 0], fill=2, hash_="bbb")
+    ab = SampleSet.concat([a, b])
+    assert len(ab) == 5 and ab.arrays["site"].dtype == np.int16
+    assert ab.meta["sites"]["train"] == ["s0", "s1", "t0", "t1", "t2"]
+    # each sample's site (and so its drive side, hence its mirroring) is the one it had in its own part
+    assert [ab.meta["sites"]["train"][i] for i in ab.arrays["site"]] == ["s0", "s1", "s1", "t2", "t0"]
+    assert list(ab.sample_drive_sides()) == ["right", "left", "left", "right", "left"]
+    assert list(ab.mirror_mask("right")) == [False, True, True, False, True]
+    np.testing.assert_array_equal(ab.rasters[:, 0, 0, 0], [1, 1, 1, 2, 2])
+    np.testing.assert_array_equal(ab.arrays["state"][:, 0], [1, 1, 1, 2, 2])
+    assert ab.meta["dataset_hash"] not in ("aaa", "bbb")
+    assert ab.meta["dataset_hash"] != SampleSet.concat([b, a]).meta["dataset_hash"]
+    assert [p["samples"] for p in ab.meta["parts"]] == [3, 2]
+    assert SampleSet.concat([a]) is a
+
+
+def test_concat_refuses_parts_that_do_not_fit() -> None:
+    a = _tiny_set(["s0"], ["right"], [0], fill=1, hash_="a")
+    other = _tiny_set(["s0"], ["left"], [0], fill=1, hash_="b")
+    with pytest.raises(ValueError, match="'s0' is left-hand"):
+        SampleSet.concat([a, other])
+    spec = get_preset("paper")
+    wrong = SampleSet("train", spec, a.meta, a.arrays, np.zeros((1, spec.size_px, spec.size_px, 3), np.uint8))
+    with pytest.raises(ValueError, match="raster spec"):
+        SampleSet.concat([a, wrong])
+    fewer = SampleSet("train", a.spec, a.meta, {k: v for k, v in a.arrays.items() if k != "future"}, a.rasters)
+    with pytest.raises(ValueError, match="arrays"):
+        SampleSet.concat([a, fewer])
+    with pytest.raises(ValueError, match="at least one"):
+        SampleSet.concat([])

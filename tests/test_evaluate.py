@@ -152,3 +152,24 @@ def test_evaluate_writes_every_section(tdata: Path, tmp_path: Path) -> None:
     assert measured_line.startswith("Measured 20") and "CPU cores" in measured_line and "evaluate" in measured_line
     assert (tmp_path / "reliability.png").stat().st_size > 1000 and (tmp_path / "evaluation_table.png").is_file()
     assert json.loads((tmp_path / "evaluation.json").read_text())["checks"] == res["checks"]
+
+
+def test_evaluate_a_val_split_scores_the_same_samples(tdata: Path, tmp_path: Path) -> None:
+    """``--split val``: the same samples cut into a val split score as they do in test, and the report says which."""
+    import shutil
+
+    root = tmp_path / "as-val"
+    shutil.copytree(tdata / "maps", root / "maps")
+    sites = load_maps_dir(root / "maps")
+    read = read_tracks(tdata / "tracks.csv", projections={k: v.projection for k, v in sites.items()})
+    build_samples(read, root / "maps", root / "samples", preset="cpu96v2", seed=0, progress=False, all_in="val",
+                  cfg=ExtractConfig(feeds=FeedMix(share=0.3)))
+    models = {"mtp_m5": tdata / "tiny.pt"}
+    as_test = evaluate(tdata, "cpu96v2", models, tmp_path / "t")
+    as_val = evaluate(root, "cpu96v2", models, tmp_path / "v", split="val")
+    assert as_val["split"] == "val" and as_test["split"] == "test"
+    assert [r["minADE"] for r in as_val["test"]["rows"]] == pytest.approx([r["minADE"] for r in as_test["test"]["rows"]])
+    md = (tmp_path / "v" / "evaluation.md").read_text()
+    assert "## Val split of as-val" in md and "## Generated test sites" not in md
+    with pytest.raises(ValueError):
+        evaluate(tdata, "cpu96v2", models, tmp_path / "none", split="val")  # tdata has no val split

@@ -124,6 +124,20 @@ def test_budget_stops_mid_epoch_with_final_validation(data: Path, tmp_path: Path
     assert (out / "best.pt").is_file()
 
 
+def test_extra_train_appends_another_folders_train_split(data: Path, tmp_path: Path) -> None:
+    extra = write_fake_samples(tmp_path / "extra" / "test32", {"train": 32}, seed=1)
+    out = tmp_path / "mix"
+    summary = train(small_cfg(data, out, extra_train=[str(extra)]))
+    assert summary["steps"] == (48 + 32) // 16  # both training splits, one epoch
+    start = read_log(out)[0]
+    assert start["n_train"] == 80 and start["n_val"] == 16  # validation stays --data's
+    assert start["data_hash"] not in (None, "fake")  # the mix is recorded as a mix
+    _, _, ckpt = load_checkpoint(out / "last.pt")
+    assert ckpt["train_config"]["extra_train"] == [str(extra)]
+    with pytest.raises(ValueError, match="extra_train"):
+        train(small_cfg(data, out, epochs=2), resume=True)  # resuming on other data is refused
+
+
 def test_cli(data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "cli"
     rc = main(["--data", str(data), "--out", str(out), "--modes", "1", "--width", "0.25", "--hidden", "16",
@@ -168,3 +182,31 @@ def test_torchrun_two_cpu_processes_end_with_identical_weights(tmp_path: Path) -
     from model_export.training.distributed import weights_digest
 
     assert weights_digest(model) == end["weights_sha256"]  # rank 0's checkpoint holds the agreed weights
+
+
+def test_fit_temperature_recovers_a_known_temperature() -> None:
+    from model_export.training.calibrate import fit_temperature
+
+    rng = np.random.default_rng(0)
+    z = rng.normal(0.0, 2.0, size=(20000, 5))
+    p = np.exp(z / 1.6)
+    p /= p.sum(1, keepdims=True)
+    best = (rng.random(len(z))[:, None] > np.cumsum(p, 1)).sum(1)  # labels drawn from softmax(z / 1.6)
+    t, nll1, nll_t = fit_temperature(z, best)
+    assert t == pytest.approx(1.6, rel=0.05) and nll_t < nll1
+
+
+def test_calibrate_on_a_validation_mix(data: Path, tmp_path: Path) -> None:
+    from model_export.training.calibrate import calibrate, main as calibrate_main
+
+    out = tmp_path / "run"
+    train(small_cfg(data, out))
+    extra = write_fake_samples(tmp_path / "extra" / "test32", {"val": 24}, seed=2)
+    res = calibrate(out / "best.pt", data, tmp_path / "cal.pt", extra_val=[extra])
+    assert res["samples"] == 16 + 24 and res["sources"] == [str(data), str(extra)]
+    _, mcfg, ckpt = load_checkpoint(tmp_path / "cal.pt")
+    assert mcfg.logit_temperature == pytest.approx(res["temperature"]) and ckpt["calibration"]["samples"] == 40
+    assert calibrate(out / "best.pt", data, tmp_path / "cal1.pt")["samples"] == 16
+    # a cap on the samples would silently drop the extra source: refused, with a clear message
+    assert calibrate_main(["--checkpoint", str(out / "best.pt"), "--data", str(data), "--out", str(tmp_path / "c.pt"),
+                           "--extra-val", str(extra), "--max-samples", "8"]) == 2

@@ -11,6 +11,7 @@ import pytest
 import shapely
 from shapely.geometry import LineString, Point
 
+from model_export.data.samples import SampleSet
 from model_export.world.driving import simulate_site
 from model_export.world.from_map import network_from_drivable, site_from_map
 from service.maps import load_site_map
@@ -66,6 +67,12 @@ def test_real_geometry_set_is_all_test(tmp_path: Path, repo_root: Path) -> None:
     assert (tmp_path / "real" / "networks" / "demo-pit.png").stat().st_size > 1000
     meta = json.loads((tmp_path / "real" / "samples" / DEFAULT_PRESET / "meta.json").read_text())
     assert meta["sites"]["test"] == ["demo-pit"]
+
+    # the same driving as training data (the read-network driving set): every sample in train, same content
+    t = build(maps, tmp_path / "as-train", duration_s=60.0, n_vehicles=4, progress=False, split="train")
+    assert t["counts"]["train"]["samples"] == m["counts"]["test"]["samples"] and t["counts"]["test"]["samples"] == 0
+    assert t["content_hash"] == m["content_hash"] and t["split"] == "train" and "evaluation" not in t["kind"]
+    assert SampleSet.load(tmp_path / "as-train" / "samples" / DEFAULT_PRESET, "train").meta["sites"]["train"] == ["demo-pit"]
 
 
 def test_geometry_stats_known_answers() -> None:

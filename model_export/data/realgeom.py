@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -87,8 +88,12 @@ def simulate_maps(sites: dict[str, SiteMap], *, duration_s: float, n_vehicles: i
 
 
 def build(maps: Path, out: Path, *, duration_s: float = 900.0, n_vehicles: int = 24, seed: int = 0,
-          preset: str = DEFAULT_PRESET, progress: bool = True, degraded_share: float | None = None) -> dict[str, Any]:
-    """Simulate driving on every map of ``maps`` and cut an all-``test`` sample set; returns the manifest.
+          preset: str = DEFAULT_PRESET, progress: bool = True, degraded_share: float | None = None,
+          split: str = "test", site_ids: Sequence[str] | None = None) -> dict[str, Any]:
+    """Simulate driving on every map of ``maps`` and cut a sample set wholly in ``split``; returns the manifest.
+
+    ``split`` is "test" for an evaluation set; "train" builds training data from maps the evaluation never sees
+    (the generated world's own training sites driven on the networks read from their maps: ``docs/world.md``).
 
     ``degraded_share`` (default: the generator's, so the set is fed like the generated test split) of the
     histories are degraded as fleet feeds send them (:mod:`model_export.data.feeds`)."""
@@ -98,6 +103,13 @@ def build(maps: Path, out: Path, *, duration_s: float = 900.0, n_vehicles: int =
 
     t0 = time.perf_counter()
     sites = load_maps_dir(maps)
+    if site_ids is not None:
+        missing = sorted(set(site_ids) - set(sites))
+        if missing:
+            raise ValueError(f"{maps}: no map for sites {missing[:5]}{' …' if len(missing) > 5 else ''}")
+        sites = {k: sites[k] for k in sorted(set(site_ids))}
+    if not sites:
+        raise ValueError(f"{maps}: no site maps to drive on")
     maps_out = out / "maps"
     maps_out.mkdir(parents=True, exist_ok=True)
     for sid, sm in sites.items():
@@ -113,13 +125,25 @@ def build(maps: Path, out: Path, *, duration_s: float = 900.0, n_vehicles: int =
     share = DEFAULT_DEGRADED_SHARE if degraded_share is None else degraded_share
     meta = build_samples(cols_read, maps_out, out / "samples", preset=preset, seed=seed,
                          cfg=ExtractConfig(feeds=FeedMix(share=share), feed_seed=seed),
-                         dataset_hash=dataset_hash, progress=progress, all_in="test")
-    manifest = {"kind": "real-geometry evaluation set", "version": VERSION, "seed": seed, "duration_s": duration_s,
+                         dataset_hash=dataset_hash, progress=progress, all_in=split)
+    kind = "real-geometry evaluation set" if split == "test" else f"read-network driving, {split} split"
+    manifest = {"kind": kind, "version": VERSION, "split": split, "seed": seed, "duration_s": duration_s,
                 "vehicles_per_site": n_vehicles, "degraded_share": share, "sites": sorted(sites), "networks": networks,
                 "track_rows": int(len(tracks["t"])), "content_hash": dataset_hash, "counts": meta["counts"],
                 "samples": {preset: f"samples/{preset}"}, "build_seconds": round(time.perf_counter() - t0, 1)}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
     return manifest
+
+
+def sites_of(spec: str, preset: str = DEFAULT_PRESET) -> list[str]:
+    """``DATA:SPLIT`` → the site ids a generated dataset put in that split (its ``samples/<preset>/meta.json``)."""
+    data, sep, split = spec.rpartition(":")
+    if not sep or not data or split not in ("train", "val", "test"):
+        raise ValueError(f"--sites-of {spec!r}: expected DATA:SPLIT with SPLIT train, val or test")
+    meta_path = Path(data) / "samples" / preset / "meta.json"
+    if not meta_path.is_file():
+        raise ValueError(f"--sites-of {spec!r}: {meta_path} does not exist")
+    return list(json.loads(meta_path.read_text())["sites"][split])
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -133,9 +157,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--preset", default=DEFAULT_PRESET)
     ap.add_argument("--degraded-share", type=float, default=None,
                     help="share of histories degraded as fleet feeds send them (default: the generator's)")
+    ap.add_argument("--split", choices=("test", "train", "val"), default="test",
+                    help="the split every sample goes to: test (an evaluation set, the default), train (extra "
+                         "training data: python -m model_export.training.train --extra-train) or val (extra "
+                         "validation data: python -m model_export.training.calibrate --extra-val, evaluate --split val)")
+    ap.add_argument("--sites-of", default=None, metavar="DATA:SPLIT",
+                    help="drive only on the sites a generated dataset put in one split, e.g. data/default:train "
+                         "(read from DATA/samples/<preset>/meta.json; --maps is then usually DATA/maps)")
+    ap.add_argument("--every", type=int, default=1, help="with --sites-of: every N-th of those sites (default all)")
     args = ap.parse_args(argv)
-    m = build(args.maps, args.out, duration_s=args.duration_s, n_vehicles=args.vehicles, seed=args.seed,
-              preset=args.preset, degraded_share=args.degraded_share)
+    site_ids = None
+    try:
+        if args.sites_of is not None:
+            site_ids = sites_of(args.sites_of, args.preset)[:: max(1, args.every)]
+        m = build(args.maps, args.out, duration_s=args.duration_s, n_vehicles=args.vehicles, seed=args.seed,
+                  preset=args.preset, degraded_share=args.degraded_share, split=args.split, site_ids=site_ids)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(json.dumps({k: m[k] for k in ("sites", "networks", "counts", "build_seconds")}, indent=2))
     return 0
 

@@ -101,6 +101,52 @@ class SampleSet:
             rasters = np.memmap(raster_path, dtype=np.uint8, mode="r", shape=(n, spec.size_px, spec.size_px, 3))
         return cls(split=split, spec=spec, meta=meta, arrays=arrays, rasters=rasters, folder=folder)
 
+    @classmethod
+    def concat(cls, parts: "list[SampleSet]") -> "SampleSet":
+        """One split made of several sample sets (a training split and extra training data), in order.
+
+        The parts must share the raster spec, the horizon and the array keys. Arrays and rasters are concatenated
+        (the rasters read into memory); each part's ``site`` indices are shifted past the sites of the parts before
+        it, so ``meta``'s ``sites`` and ``drive_side`` describe every sample. ``meta``'s ``dataset_hash`` becomes a
+        hash of the parts' hashes (in order), so a run trained on the mix records what it was.
+        """
+        import hashlib
+
+        if not parts:
+            raise ValueError("concat needs at least one sample set")
+        if len(parts) == 1:
+            return parts[0]
+        first = parts[0]
+        for ds in parts[1:]:
+            where = ds.folder or "a sample set"
+            if ds.spec != first.spec:
+                raise ValueError(f"{where}: raster spec {ds.spec.name} differs from {first.spec.name}")
+            if set(ds.arrays) != set(first.arrays):
+                raise ValueError(f"{where}: arrays {sorted(ds.arrays)} differ from {sorted(first.arrays)}")
+            if ds.horizon_steps != first.horizon_steps:
+                raise ValueError(f"{where}: horizon {ds.horizon_steps} steps differs from {first.horizon_steps}")
+        names: list[str] = []
+        sides: dict[str, str] = {}
+        arrays: dict[str, list[npt.NDArray[Any]]] = {k: [] for k in first.arrays}
+        for ds in parts:
+            part_names = list(ds.meta.get("sites", {}).get(ds.split, []))
+            part_sides = ds.site_drive_sides()
+            for k, v in ds.arrays.items():
+                arrays[k].append(v + len(names) if k == "site" else v)
+            for n, side in zip(part_names, part_sides):
+                if sides.setdefault(n, side) != side:
+                    raise ValueError(f"site {n!r} is {side}-hand in {ds.folder} but {sides[n]}-hand before")
+            names += part_names
+        if len(names) > np.iinfo(np.int16).max:
+            raise ValueError(f"{len(names)} sites do not fit the int16 site index")
+        digest = hashlib.sha256("+".join(str(ds.meta.get("dataset_hash")) for ds in parts).encode()).hexdigest()
+        meta = {**first.meta, "sites": {**first.meta.get("sites", {}), first.split: names}, "drive_side": sides,
+                "dataset_hash": digest, "parts": [{"folder": str(ds.folder), "split": ds.split, "samples": len(ds),
+                                                   "dataset_hash": ds.meta.get("dataset_hash")} for ds in parts]}
+        out = {k: np.concatenate(v).astype(first.arrays[k].dtype, copy=False) for k, v in arrays.items()}
+        rasters = np.concatenate([np.asarray(ds.rasters) for ds in parts])
+        return cls(split=first.split, spec=first.spec, meta=meta, arrays=out, rasters=rasters, folder=None)
+
     def site_drive_sides(self) -> list[str]:
         """Drive side of each site of this split (index = the ``site`` array's value).
 

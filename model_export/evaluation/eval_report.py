@@ -10,6 +10,11 @@ from model_export.evaluation.evaluate import STATIONARY_SPEED_MPS
 SET_TITLES = {"test": "generated test sites", "real": "real-geometry set"}
 
 
+def _titles(res: dict[str, Any]) -> dict[str, str]:
+    """Each set's title: ``SET_TITLES``, or what the evaluation says it scored instead (``--split val``)."""
+    return {**SET_TITLES, **res.get("set_titles", {})}
+
+
 def _f(v: Any, fmt: str = ".3f") -> str:
     return "–" if v is None else format(v, fmt)
 
@@ -29,7 +34,7 @@ def _plot_table(res: dict[str, Any], path: Path) -> None:
         for ax, metric, label in zip(axes[row], ("minADE", "minFDE", "miss_rate"),
                                      ("minADE (m)", "minFDE (m)", "miss rate (FDE > 2 m)")):
             ax.bar(names, [r[metric] for r in rows], color=colours)
-            ax.set_title(f"{label}, {SET_TITLES[key]}", fontsize=9)
+            ax.set_title(f"{label}, {_titles(res)[key]}", fontsize=9)
             ax.tick_params(axis="x", rotation=40, labelsize=8)
     fig.tight_layout()
     fig.savefig(path)
@@ -50,7 +55,7 @@ def _plot_reliability(res: dict[str, Any], path: Path) -> bool:
     for key, m, c in series:
         xs = [b["mean_probability"] for b in c["bins"]]
         ys = [b["hit_rate"] for b in c["bins"]]
-        ax.plot(xs, ys, marker="o", label=f"{m}, {SET_TITLES[key]} (ECE {c['ece']:.3f})")
+        ax.plot(xs, ys, marker="o", label=f"{m}, {_titles(res)[key]} (ECE {c['ece']:.3f})")
     ax.set_xlabel("top mode's probability (bin mean)")
     ax.set_ylabel("share of samples where the top mode is the best one")
     ax.set_xlim(0, 1)
@@ -148,7 +153,7 @@ def write_report(res: dict[str, Any], out: Path) -> Path:
         if key not in res:
             continue
         part = res[key]
-        lines += [f"## {SET_TITLES[key].capitalize()}", "",
+        lines += [f"## {_titles(res)[key].capitalize()}", "",
                   f"Sites: {', '.join(part['sites'][:12])}{' …' if len(part['sites']) > 12 else ''} ({len(part['sites'])} sites, "
                   f"{part['samples']} samples, dataset `{part['dataset_hash'][:16]}`). Places: "
                   + ", ".join(f"{k} {v}" for k, v in part["places"].items()) + ".", ""]
@@ -168,7 +173,7 @@ def write_report(res: dict[str, Any], out: Path) -> Path:
                 motion = row.get("ece_by_motion") or {}
                 split = ", ".join(f"{lab} {d['ece']:.3f} ({d['samples']} samples)" for lab, d in motion.items()
                                          if d["ece"] is not None) if motion else ""
-                lines.append(f"- {m}, {SET_TITLES[key]}: ECE {c['ece']:.3f}, mean top probability "
+                lines.append(f"- {m}, {_titles(res)[key]}: ECE {c['ece']:.3f}, mean top probability "
                              f"{c['mean_top_probability']:.3f}, top mode is the best in {c['top_is_best_rate']:.3f}"
                              + (f"; by the newest speed (stationary ≤ {STATIONARY_SPEED_MPS:g} m/s): {split}" if split else ""))
         lines.append("")

@@ -493,19 +493,23 @@ def measured(command: str) -> dict[str, str]:
 
 def evaluate(data: Path, preset: str, models: dict[str, Path], report_dir: Path, max_samples: int | None = None,
              drive_side: str | None = "model", real: Path | None = None, feeds: bool = False, stability: bool = False,
-             max_feed_samples: int = 3000, candidate: str = "mtp_m5", command: str | None = None) -> dict[str, Any]:
+             max_feed_samples: int = 3000, candidate: str = "mtp_m5", command: str | None = None,
+             split: str = "test") -> dict[str, Any]:
     """Everything of the module docstring; writes ``report_dir/evaluation.{json,md}`` and figures. ``command``: the
-    command line that asked for it, recorded with the date and the machine (:func:`measured`)."""
+    command line that asked for it, recorded with the date and the machine (:func:`measured`). ``split``: the
+    split of ``data`` scored (``val`` to compare choices without looking at the test split)."""
     from model_export.evaluation.eval_report import write_report
 
     report_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = report_dir / "figures"
     res: dict[str, Any] = {"measured": measured(command or "model_export.evaluation.evaluate.evaluate(...)"),
                            "raster_preset": preset, "miss_threshold_m": metrics.MISS_THRESHOLD_M, "drive_side": drive_side,
-                           "models": {k: str(v) for k, v in models.items()}, "targets": TARGETS}
+                           "models": {k: str(v) for k, v in models.items()}, "targets": TARGETS, "split": split}
+    if split != "test":
+        res["set_titles"] = {"test": f"{split} split of {data.name}"}
     parts = [("test", data)] + ([("real", real)] if real is not None else [])
     for key, folder in parts:
-        ds, sites = _load(folder, preset, "test", max_samples)
+        ds, sites = _load(folder, preset, split if key == "test" else "test", max_samples)
         # no pictures of the real-geometry set: a real mine's mask may come without a licence to redistribute
         res[key] = evaluate_set(set_context(key, ds, sites), models, drive_side, fig_dir if key == "test" else None)
         res[key]["site_drive_sides"] = dict(zip(res[key]["sites"], ds.site_drive_sides()))
@@ -537,6 +541,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--drive-side", choices=("model", "right", "left", "none"), default="model",
                     help="traffic side the models are fed (other-side sites mirrored, as the service does): 'model' = "
                          "each model's own (ONNX metadata, checkpoint config); 'none' = every sample as rendered")
+    ap.add_argument("--split", choices=("test", "val"), default="test",
+                    help="the split of --data scored (val: compare choices without the test split; --real is always test)")
     args = ap.parse_args(argv)
     import shlex
     import sys
@@ -552,7 +558,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     side = None if args.drive_side == "none" else args.drive_side
     res = evaluate(args.data, args.preset, models, args.out, args.max_samples, drive_side=side, real=args.real,
                    feeds=args.feeds, stability=args.stability, max_feed_samples=args.max_feed_samples,
-                   candidate=args.candidate, command=command)
+                   candidate=args.candidate, command=command, split=args.split)
     for key in ("test", "real"):
         for r in res.get(key, {}).get("rows", []):
             print(f"{key:4s} {r['method']:18s} minADE {r['minADE']:.3f}  minFDE {r['minFDE']:.3f}  miss {r['miss_rate']:.3f}  "

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -48,10 +49,12 @@ def fit_temperature(logits: npt.ArrayLike, best_mode: npt.ArrayLike) -> tuple[fl
     return float(T_GRID[k]), base, float(nll[k])
 
 
-def val_logits(checkpoint: Path, data: Path, max_samples: int | None = None, threads: int = 2
+def val_logits(checkpoint: Path, data: Path, max_samples: int | None = None, threads: int = 2,
+               extra_val: Sequence[Path] = ()
                ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """(trajectories (N, M, H, 2), logits (N, M), ground truth (N, H, 2)) of a checkpoint on the validation split,
-    fed as the service feeds it (other-side sites mirrored)."""
+    fed as the service feeds it (other-side sites mirrored). ``extra_val``: more samples folders whose validation
+    splits are appended (a model trained with ``--extra-train`` is calibrated on the same mix of sources)."""
     import torch
 
     from model_export.data.samples import SampleSet, model_inputs
@@ -61,6 +64,8 @@ def val_logits(checkpoint: Path, data: Path, max_samples: int | None = None, thr
     torch.set_num_threads(threads)
     model, cfg, _ = load_checkpoint(checkpoint)
     ds = SampleSet.load(data, "val")
+    if extra_val:
+        ds = SampleSet.concat([ds, *(SampleSet.load(p, "val") for p in extra_val)])
     n = len(ds) if max_samples is None else min(max_samples, len(ds))
     mirror = ds.mirror_mask(cfg.drive_side)
     trajs, logits = [], []
@@ -75,13 +80,17 @@ def val_logits(checkpoint: Path, data: Path, max_samples: int | None = None, thr
     return np.concatenate(trajs).astype(np.float64), np.concatenate(logits).astype(np.float64), gt
 
 
-def calibrate(checkpoint: Path, data: Path, out: Path, max_samples: int | None = None) -> dict[str, Any]:
-    """Fit T on validation, write the calibrated checkpoint to ``out``; returns the figures."""
+def calibrate(checkpoint: Path, data: Path, out: Path, max_samples: int | None = None,
+              extra_val: Sequence[Path] = ()) -> dict[str, Any]:
+    """Fit T on validation (``data``'s, and that of each of ``extra_val``), write the calibrated checkpoint to
+    ``out``; returns the figures."""
     import torch
 
     from model_export.training.network import CHECKPOINT_FORMAT
 
-    traj, logits, gt = val_logits(checkpoint, data, max_samples)
+    if extra_val and max_samples is not None:
+        raise ValueError("--max-samples would cut the validation mix to its first source; give one or the other")
+    traj, logits, gt = val_logits(checkpoint, data, max_samples, extra_val=extra_val)
     best = metrics.ade_per_mode(traj, gt).argmin(axis=1)
     t, nll0, nll1 = fit_temperature(logits, best)
     before = metrics.top_mode_calibration(traj, np.exp(_log_softmax(logits)), gt)
@@ -90,7 +99,8 @@ def calibrate(checkpoint: Path, data: Path, out: Path, max_samples: int | None =
     if doc.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{checkpoint}: not a {CHECKPOINT_FORMAT} checkpoint")
     doc["model_config"] = {**doc["model_config"], "logit_temperature": t}
-    doc["calibration"] = {"split": "val", "samples": int(len(gt)), "temperature": t, "nll_before": nll0, "nll_after": nll1,
+    doc["calibration"] = {"split": "val", "samples": int(len(gt)), "sources": [str(data), *map(str, extra_val)],
+                          "temperature": t, "nll_before": nll0, "nll_after": nll1,
                           "ece_before": before["ece"], "ece_after": after["ece"]}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
@@ -106,8 +116,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--data", required=True, type=Path, help="samples folder with val.npz, e.g. DATA/samples/cpu96v2")
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--max-samples", type=int, default=None)
+    ap.add_argument("--extra-val", action="append", default=[], type=Path, metavar="SAMPLES",
+                    help="another samples folder whose val split joins the fit (repeatable), e.g. the read-network "
+                         "driving set of the validation sites for a model trained with --extra-train")
     args = ap.parse_args(argv)
-    print(json.dumps(calibrate(args.checkpoint, args.data, args.out, args.max_samples), indent=1))
+    try:
+        res = calibrate(args.checkpoint, args.data, args.out, args.max_samples, extra_val=args.extra_val)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(res, indent=1))
     return 0
 
 

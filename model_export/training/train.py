@@ -36,7 +36,7 @@ import math
 import sys
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +94,9 @@ class TrainConfig:
     #: Fine-tuning: start from this checkpoint's weights and keep its config — normalisation buffers, temperature,
     #: drive side — instead of a fresh network with statistics of the training split (``--init``).
     init_from: str | None = None
+    #: More training data: the ``train`` split of each of these sample folders is appended to ``data``'s (validation
+    #: stays ``data``'s), e.g. the read-network driving set of ``docs/world.md`` (``--extra-train``).
+    extra_train: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.modes < 1:
@@ -329,6 +332,8 @@ def _open(cfg: TrainConfig, resume: bool, ranks: distributed.Ranks) -> _Run:
     out.mkdir(parents=True, exist_ok=True)
     log = _Log(out / "log.jsonl", enabled=ranks.main)
     train_ds = SampleSet.load(cfg.data, "train")
+    if cfg.extra_train:
+        train_ds = SampleSet.concat([train_ds, *(SampleSet.load(p, "train") for p in cfg.extra_train)])
     val_ds = SampleSet.load(cfg.data, "val")
     if cfg.raster_preset is not None and cfg.raster_preset != train_ds.spec.name:
         raise ValueError(f"raster_preset {cfg.raster_preset!r} but {cfg.data} holds {train_ds.spec.name!r}")
@@ -343,7 +348,8 @@ def _open(cfg: TrainConfig, resume: bool, ranks: distributed.Ranks) -> _Run:
             raise ValueError(f"--resume: {last} does not exist")
         model, mcfg, extra = load_checkpoint(last)
         old = TrainConfig.from_dict(extra["train_config"])
-        for k in ("modes", "width_mult", "hidden", "batch", "seed", "alpha", "angle_threshold_deg", "drive_side"):
+        for k in ("modes", "width_mult", "hidden", "batch", "seed", "alpha", "angle_threshold_deg", "drive_side",
+                  "extra_train"):
             if getattr(old, k) != getattr(cfg, k):
                 raise ValueError(f"--resume: {k} = {getattr(cfg, k)!r} differs from the checkpoint's {getattr(old, k)!r}")
         torch.set_rng_state(extra["torch_rng"])
@@ -538,6 +544,9 @@ def parse_args(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
     ap.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     ap.add_argument("--init", default=None, metavar="CHECKPOINT",
                     help="fine-tune: start from this checkpoint's weights and config (normalisation kept); use a lower --lr")
+    ap.add_argument("--extra-train", action="append", default=[], metavar="SAMPLES",
+                    help="another samples folder whose train split is appended to --data's (repeatable); "
+                         "validation stays --data's")
     ap.add_argument("--device", choices=("cpu", "cuda"), default=d.device,
                     help="cpu (gloo under torchrun) or cuda (nccl under torchrun, one GPU per process)")
     a = ap.parse_args(argv)
@@ -565,6 +574,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
         drive_side=a.drive_side,
         device=a.device,
         init_from=a.init,
+        extra_train=list(a.extra_train),
     )
     return cfg, bool(a.resume)
 
