@@ -184,7 +184,7 @@ def test_adapt_on_maps_improves_the_mines_held_out_min_ade(mine_maps: Path, tmp_
 
     out, report = tmp_path / "models" / "mine.onnx", tmp_path / "report"
     rc = main(["--maps", str(mine_maps), "--out", str(out), "--sim-duration-s", "600", "--sim-vehicles", "12",
-               "--epochs", "1", "--budget-min", "5", "--report-dir", str(report), "--no-progress"])
+               "--epochs", "4", "--budget-min", "5", "--report-dir", str(report), "--no-progress"])
     assert rc == 0
     doc = _report(report)
     rows = {r["method"]: r for r in doc["evaluation"]["rows"]}
