@@ -197,7 +197,8 @@ def test_fit_temperature_recovers_a_known_temperature() -> None:
 
 
 def test_calibrate_on_a_validation_mix(data: Path, tmp_path: Path) -> None:
-    from model_export.training.calibrate import calibrate, main as calibrate_main
+    from model_export.training.calibrate import calibrate
+    from model_export.training.calibrate import main as calibrate_main
 
     out = tmp_path / "run"
     train(small_cfg(data, out))
