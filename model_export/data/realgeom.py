@@ -15,6 +15,10 @@ Writes ``OUT/maps/`` (copies of the maps), ``OUT/tracks.parquet``, ``OUT/samples
 ``OUT/networks/<site_id>.png`` (the road network read from each map, with the tracks) and ``OUT/manifest.json``.
 A real mask without a redistribution licence must stay out of the repository: write OUT outside it or under
 ``data/`` (ignored by git).
+
+The same driving on the generated world's own maps is training and validation data (``--split train`` / ``val``,
+``--sites-of data/default:train`` to keep the world's split by site): a model that has only seen the networks the
+generator designed is weak on networks read from a map (``docs/world.md`` § Read-network driving).
 """
 
 from __future__ import annotations
