@@ -183,7 +183,7 @@ def test_adapt_on_maps_improves_the_mines_held_out_min_ade(mine_maps: Path, tmp_
     from service.model import load_model
 
     out, report = tmp_path / "models" / "mine.onnx", tmp_path / "report"
-    rc = main(["--maps", str(mine_maps), "--out", str(out), "--sim-duration-s", "600", "--sim-vehicles", "12",
+    rc = main(["--maps", str(mine_maps), "--out", str(out), "--sim-duration-s", "1200", "--sim-vehicles", "16",
                "--epochs", "4", "--budget-min", "5", "--report-dir", str(report), "--no-progress"])
     assert rc == 0
     doc = _report(report)
