@@ -245,7 +245,6 @@ def test_tracker_does_not_orbit_a_hook_it_cannot_steer() -> None:
     assert (tr["speed"] < 0.5).sum() * driving.OUTPUT_DT_S <= 10.0
 
 
-
 def test_lane_drift_follows_the_class(t_site: Site) -> None:
     """``lane_drift_m`` sets how far a driver wanders across the lane on open road (a calibration knob)."""
     sm = driving._SiteModel(t_site)

@@ -98,3 +98,12 @@ def test_no_vehicle_orbits_on_an_imported_map(repo_root: Path) -> None:
     edges = np.flatnonzero(np.diff(np.r_[0, crawl.astype(int), 0]))
     longest_s = float((edges[1::2] - edges[::2]).max(initial=0)) * 0.1
     assert longest_s < 90.0, longest_s
+
+
+def test_realgeom_cli_refuses_every_without_sites_of(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from model_export.data.realgeom import main
+
+    assert main(["--maps", str(tmp_path), "--out", str(tmp_path / "o"), "--every", "2"]) == 2
+    assert "--every 2: needs --sites-of" in capsys.readouterr().err
+    assert main(["--maps", str(tmp_path), "--out", str(tmp_path / "o"), "--sites-of", "nowhere:bogus"]) == 2
+    assert "expected DATA:SPLIT" in capsys.readouterr().err

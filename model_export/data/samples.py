@@ -102,6 +102,11 @@ class SampleSet:
         return cls(split=split, spec=spec, meta=meta, arrays=arrays, rasters=rasters, folder=folder)
 
     @classmethod
+    def load_all(cls, folders: "list[str | Path]", split: str) -> "SampleSet":
+        """``split`` of every folder, in order, as one set (:meth:`concat`; one folder: just :meth:`load`)."""
+        return cls.concat([cls.load(f, split) for f in folders])
+
+    @classmethod
     def concat(cls, parts: "list[SampleSet]") -> "SampleSet":
         """One split made of several sample sets (a training split and extra training data), in order.
 

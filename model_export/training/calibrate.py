@@ -63,9 +63,7 @@ def val_logits(checkpoint: Path, data: Path, max_samples: int | None = None, thr
 
     torch.set_num_threads(threads)
     model, cfg, _ = load_checkpoint(checkpoint)
-    ds = SampleSet.load(data, "val")
-    if extra_val:
-        ds = SampleSet.concat([ds, *(SampleSet.load(p, "val") for p in extra_val)])
+    ds = SampleSet.load_all([data, *extra_val], "val")
     n = len(ds) if max_samples is None else min(max_samples, len(ds))
     mirror = ds.mirror_mask(cfg.drive_side)
     trajs, logits = [], []

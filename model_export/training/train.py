@@ -331,9 +331,7 @@ def _open(cfg: TrainConfig, resume: bool, ranks: distributed.Ranks) -> _Run:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     log = _Log(out / "log.jsonl", enabled=ranks.main)
-    train_ds = SampleSet.load(cfg.data, "train")
-    if cfg.extra_train:
-        train_ds = SampleSet.concat([train_ds, *(SampleSet.load(p, "train") for p in cfg.extra_train)])
+    train_ds = SampleSet.load_all([cfg.data, *cfg.extra_train], "train")
     val_ds = SampleSet.load(cfg.data, "val")
     if cfg.raster_preset is not None and cfg.raster_preset != train_ds.spec.name:
         raise ValueError(f"raster_preset {cfg.raster_preset!r} but {cfg.data} holds {train_ds.spec.name!r}")

@@ -584,9 +584,9 @@ def _build_plan(
 class Moods:
     """A driver is a person with moods, not a controller: along the path, stretches of ``stretch_m`` metres
     (uniform) each get a speed factor. On open road the factor is ``open_road`` (small changes of pace, so
-    through-road speeds keep their calibration), or with ``p_open_slow`` a hesitation over ``slow_m``; near a junction, roundabout or pad (within ``near_m`` before
-    it, and in it) a stretch is cruising (``cruise``), hesitating (``p_hesitate``: ``hesitate``) or creeping
-    (``p_creep``: ``creep``), and starts with a stop for no visible reason with ``p_stop`` (dwell ``stop_s``),
+    through-road speeds keep their calibration), or with ``p_open_slow`` a hesitation over ``slow_m``; near a
+    junction, roundabout or pad (within ``near_m`` before it, and in it) a stretch is cruising (``cruise``),
+    hesitating (``p_hesitate``: ``hesitate``) or creeping (``p_creep``: ``creep``), and starts with a stop for no visible reason with ``p_stop`` (dwell ``stop_s``),
     after which the driver pulls away from standstill. Factors scale the speed caps; the curvature,
     lateral-acceleration and yaw-rate limits still apply."""
 
