@@ -65,6 +65,14 @@ def test_smallest_angle_when_none_within_threshold() -> None:
     assert select_best_mode(pred, gt).tolist() == [1]
 
 
+def test_threshold_180_is_pure_lowest_ade() -> None:
+    """180° makes every mode a candidate (the trainer's default): m* is the lowest-ADE mode, whatever the angles."""
+    g = torch.Generator().manual_seed(3)
+    pred, gt = torch.randn(64, 5, H, 2, generator=g) * 10.0, torch.randn(64, H, 2, generator=g) * 10.0
+    torch.testing.assert_close(select_best_mode(pred, gt, angle_threshold_deg=180.0), mode_ade(pred, gt).argmin(dim=1))
+    assert (select_best_mode(pred, gt) != mode_ade(pred, gt).argmin(dim=1)).any()  # the paper's 5° differs here
+
+
 def test_stationary_ground_truth_uses_lowest_ade() -> None:
     gt = torch.zeros(1, H, 2) + torch.tensor([0.1, 0.0])  # stopped vehicle, end 0.1 m away
     pred = torch.stack([line(0.0, 3.0), line(-1.0, 0.0), line(0.0, -0.5)])[None]

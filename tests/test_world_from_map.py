@@ -107,3 +107,24 @@ def test_realgeom_cli_refuses_every_without_sites_of(tmp_path: Path, capsys: pyt
     assert "--every 2: needs --sites-of" in capsys.readouterr().err
     assert main(["--maps", str(tmp_path), "--out", str(tmp_path / "o"), "--sites-of", "nowhere:bogus"]) == 2
     assert "expected DATA:SPLIT" in capsys.readouterr().err
+    assert main(["--maps", str(tmp_path), "--out", str(tmp_path / "o"), "--start", "1"]) == 2
+    assert "--start 1: needs --sites-of" in capsys.readouterr().err
+
+
+def test_sites_of_every_and_start_split_a_dataset_split_into_disjoint_parts(tmp_path: Path) -> None:
+    import json
+
+    from model_export.data.realgeom import sites_of
+
+    meta = tmp_path / "data" / "samples" / "cpu96v2" / "meta.json"
+    meta.parent.mkdir(parents=True)
+    names = [f"pit-{i:03d}" for i in range(7)]
+    meta.write_text(json.dumps({"sites": {"train": names, "val": ["v"], "test": ["t"]}}))
+    spec = f"{tmp_path / 'data'}:train"
+    assert sites_of(spec, "cpu96v2") == names
+    first, second = sites_of(spec, "cpu96v2", 2, 0), sites_of(spec, "cpu96v2", 2, 1)
+    assert first == ["pit-000", "pit-002", "pit-004", "pit-006"] and second == ["pit-001", "pit-003", "pit-005"]
+    assert sorted(first + second) == names
+    for every, start in ((2, 2), (2, -1), (0, 0)):
+        with pytest.raises(ValueError, match=f"--every {every} --start {start}"):
+            sites_of(spec, "cpu96v2", every, start)

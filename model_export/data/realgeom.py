@@ -139,15 +139,18 @@ def build(maps: Path, out: Path, *, duration_s: float = 900.0, n_vehicles: int =
     return manifest
 
 
-def sites_of(spec: str, preset: str = DEFAULT_PRESET) -> list[str]:
-    """``DATA:SPLIT`` → the site ids a generated dataset put in that split (its ``samples/<preset>/meta.json``)."""
+def sites_of(spec: str, preset: str = DEFAULT_PRESET, every: int = 1, start: int = 0) -> list[str]:
+    """``DATA:SPLIT`` → the site ids a generated dataset put in that split (its ``samples/<preset>/meta.json``),
+    in its order; every ``every``-th of them from the ``start``-th (0-based, below ``every``)."""
+    if every < 1 or not 0 <= start < every:
+        raise ValueError(f"--every {every} --start {start}: needs every >= 1 and 0 <= start < every")
     data, sep, split = spec.rpartition(":")
     if not sep or not data or split not in ("train", "val", "test"):
         raise ValueError(f"--sites-of {spec!r}: expected DATA:SPLIT with SPLIT train, val or test")
     meta_path = Path(data) / "samples" / preset / "meta.json"
     if not meta_path.is_file():
         raise ValueError(f"--sites-of {spec!r}: {meta_path} does not exist")
-    return list(json.loads(meta_path.read_text())["sites"][split])
+    return list(json.loads(meta_path.read_text())["sites"][split])[start::every]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -169,13 +172,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="drive only on the sites a generated dataset put in one split, e.g. data/default:train "
                          "(read from DATA/samples/<preset>/meta.json; --maps is then usually DATA/maps)")
     ap.add_argument("--every", type=int, default=1, help="with --sites-of: every N-th of those sites (default all)")
+    ap.add_argument("--start", type=int, default=0,
+                    help="with --every: the first of those sites taken (0-based; --every 2 --start 1 is the other half)")
     args = ap.parse_args(argv)
     site_ids = None
     try:
         if args.every < 1 or (args.every != 1 and args.sites_of is None):
             raise ValueError(f"--every {args.every}: needs --sites-of and a value of at least 1")
+        if args.start != 0 and args.sites_of is None:
+            raise ValueError(f"--start {args.start}: needs --sites-of and --every")
         if args.sites_of is not None:
-            site_ids = sites_of(args.sites_of, args.preset)[:: args.every]
+            site_ids = sites_of(args.sites_of, args.preset, args.every, args.start)
         m = build(args.maps, args.out, duration_s=args.duration_s, n_vehicles=args.vehicles, seed=args.seed,
                   preset=args.preset, degraded_share=args.degraded_share, split=args.split, site_ids=site_ids)
     except ValueError as e:

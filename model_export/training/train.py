@@ -10,8 +10,8 @@ Design points:
   M = 1, 2, 3, 5 can be trained with the *same* budget.
 * **Schedule.** AdamW, linear warm-up then cosine decay, driven by *progress* =
   max(elapsed / budget, step / (epochs · steps_per_epoch)), so the decay finishes exactly
-  when training stops whichever limit bites. ``--schedule constant --lr 1e-4`` reproduces
-  the paper (Adam 1e-4, no schedule). With only ``--epochs`` the run is fully deterministic;
+  when training stops whichever limit bites. ``--schedule constant --lr 1e-4 --angle-threshold 5``
+  reproduces the paper (Adam 1e-4, no schedule, best mode within 5° of the true end point). With only ``--epochs`` the run is fully deterministic;
   with a time budget the schedule depends on the machine's speed (the price of fairness).
   Default: peak 3e-3, 10 epochs (Table 1's recipe; the learning-rate comparison is in
   ``reports/training.md``).
@@ -81,7 +81,9 @@ class TrainConfig:
     budget_min: float | None = None
     seed: int = 0
     alpha: float = 1.0
-    angle_threshold_deg: float = 5.0
+    #: 180 = every mode competes on ADE (pure min-ADE selection, measured better than the paper's 5° on validation:
+    #: reports/training.md § Choices); ``--angle-threshold 5`` is the paper's rule
+    angle_threshold_deg: float = 180.0
     stationary_m: float = 0.5
     threads: int = 2
     channels_last: bool = True
@@ -531,7 +533,9 @@ def parse_args(argv: Sequence[str] | None) -> tuple[TrainConfig, bool]:
     ap.add_argument("--budget-min", type=float, default=0.0, help="wall-clock budget, minutes (0 = none)")
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--alpha", type=float, default=d.alpha, help="weight of the ADE term")
-    ap.add_argument("--angle-threshold", type=float, default=d.angle_threshold_deg, help="degrees")
+    ap.add_argument("--angle-threshold", type=float, default=d.angle_threshold_deg,
+                    help="degrees: modes whose end point lies within this angle of the true one compete on ADE for the "
+                         "loss's best mode (default 180 = all of them; the paper's rule is 5)")
     ap.add_argument("--threads", type=int, default=d.threads)
     ap.add_argument("--no-channels-last", action="store_true")
     ap.add_argument("--max-val", type=int, default=None, help="validate on at most this many samples")
