@@ -34,7 +34,8 @@ cfg, resume = parse_args(sys.argv[1:])
 out = pathlib.Path(cfg.out); out.mkdir(parents=True, exist_ok=True)
 with open(out / "calls.jsonl", "a") as f:
     f.write(json.dumps({{"modes": cfg.modes, "epochs": cfg.epochs, "lr": cfg.lr, "threads": cfg.threads,
-                        "data": cfg.data, "resume": resume, "budget_min": cfg.budget_min}}) + "\\n")
+                        "data": cfg.data, "resume": resume, "budget_min": cfg.budget_min,
+                        "angle": cfg.angle_threshold_deg}}) + "\\n")
 (out / "last.pt").touch()
 ' "$@"
 """
@@ -47,7 +48,7 @@ def _calls(runs: Path, m: int) -> list[dict[str, Any]]:
 @pytest.mark.slow  # runs the Table 1 script: eight trainer starts
 def test_train_table1_legs_resume_and_threads(tmp_path: Path) -> None:
     """Each model trains in two legs (10 then 20 epochs, the second resuming the first) at the recipe's learning
-    rate; the cores are shared out within a group; a rerun resumes every leg."""
+    rate and the paper's mode selection; the cores are shared out within a group; a rerun resumes every leg."""
     fake = tmp_path / "fake_python"
     fake.write_text(FAKE_TRAIN.format(python=sys.executable))
     fake.chmod(0o755)
@@ -62,6 +63,7 @@ def test_train_table1_legs_resume_and_threads(tmp_path: Path) -> None:
         assert (second["modes"], second["epochs"], second["resume"]) == (m, 20, True)
         for c in (first, second):
             assert (c["threads"], c["lr"], c["data"], c["budget_min"]) == (threads, 3e-3, "data/x", None)
+            assert c["angle"] == 5.0  # Table 1 is the paper's method: best mode within 5° of the true end point
     subprocess.run(["bash", str(ROOT / "tools" / "train_table1.sh"), "data/x", str(runs)], env=env,
                    capture_output=True, text=True, timeout=120, check=True)
     assert all(c["resume"] for c in _calls(runs, 5)[2:]) and len(_calls(runs, 5)) == 4
@@ -94,6 +96,9 @@ def test_training_report_reads_legs(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     assert [leg["event"] for leg in start["legs"]] == ["start", "resume"]
     recipe = mod._recipe(start)
     assert "epochs 2 (1 thread(s)); resumed at epoch 2 with --epochs 4 (2 thread(s)" in recipe
+    assert "selection" not in recipe and "best mode" not in recipe  # logs from before the option: nothing claimed
+    assert ", best mode within 5° then by ADE, " in mod._recipe({"train_config": {**_cfg(2, 1), "angle_threshold_deg": 5.0}})
+    assert ", best mode by ADE alone, " in mod._recipe({"train_config": {**_cfg(2, 1), "angle_threshold_deg": 180.0}})
     out = tmp_path / "reports"
     monkeypatch.setattr("sys.argv", ["training_report", "--runs", str(tmp_path / "runs"), "--out", str(out)])
     assert mod.main() == 0

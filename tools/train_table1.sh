@@ -12,6 +12,8 @@
 # DRIVE_SIDE (default empty): empty trains on the samples as rendered, which is how the shipped Table 1 models
 # were trained (they are *served* and evaluated canonicalised: `--drive-side right` for evaluate and export);
 # DRIVE_SIDE=right trains canonicalised too (left-hand sites mirrored, model_export.training.train --drive-side).
+# ANGLE (default 5): the loss's mode-selection angle, degrees (the paper's 5°, as the Table 1 models were trained;
+# the trainer's own default is 180 = best mode by ADE alone).
 # Resumable: rerunning continues every run from its last.pt; a finished leg is a no-op.
 # Usage: tools/train_table1.sh [DATA_SAMPLES_DIR] [RUNS_DIR]        e.g. tools/train_table1.sh data/default/samples/cpu96 runs/e20
 set -euo pipefail
@@ -23,13 +25,14 @@ STAGES=${STAGES:-10 20}
 MODEL_GROUPS=${MODEL_GROUPS:-5;1 2 3}
 CORES=${CORES:-2}
 DRIVE_SIDE=${DRIVE_SIDE:-}
+ANGLE=${ANGLE:-5}
 PY=${PYTHON:-.venv/bin/python}
 mkdir -p "$RUNS"
 train() {  # $1 = modes, $2 = threads
   local e
   for e in $STAGES; do
     "$PY" -m model_export.training.train --data "$DATA" --out "$RUNS/m$1" --modes "$1" --epochs "$e" --budget-min 0 \
-      --lr "$LR" --threads "$2" --max-val 3000 --no-progress $([ -f "$RUNS/m$1/last.pt" ] && echo --resume) \
+      --lr "$LR" --angle-threshold "$ANGLE" --threads "$2" --max-val 3000 --no-progress $([ -f "$RUNS/m$1/last.pt" ] && echo --resume) \
       ${DRIVE_SIDE:+--drive-side "$DRIVE_SIDE"} \
       >> "$RUNS/m$1.log" 2>&1
   done

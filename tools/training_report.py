@@ -50,9 +50,12 @@ def _recipe(start: dict[str, Any]) -> str:
         schedule = "; ".join(parts)
     else:
         schedule = f"epochs {c.get('epochs')}, {c.get('threads')} thread(s)"
+    angle = c.get("angle_threshold_deg")
+    selection = f", best mode within {angle:g}° then by ADE" if angle is not None and angle < 180 else (
+        ", best mode by ADE alone" if angle is not None else "")
     return (f"preset `{preset}`, M = {c.get('modes')}, width {c.get('width_mult')}, hidden {c.get('hidden')}, "
-            f"batch {c.get('batch')}, AdamW peak lr {c.get('lr'):g} {c.get('schedule')}, seed {c.get('seed')}, "
-            f"{schedule}")
+            f"batch {c.get('batch')}, AdamW peak lr {c.get('lr'):g} {c.get('schedule')}, seed {c.get('seed')}"
+            f"{selection}, {schedule}")
 
 
 def main() -> int:

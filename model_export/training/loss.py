@@ -6,7 +6,9 @@ Mode selection, per sample (vectorised over the batch, no Python loop):
 1. θ_m = angle between the predicted end point of mode m and the true end point, both seen
    from the agent origin (agent frame), in [0, π].
 2. Modes with θ_m ≤ ``angle_threshold_deg`` are candidates; m* is the candidate with the
-   lowest ADE. If there is no candidate, m* is the mode with the smallest angle.
+   lowest ADE. If there is no candidate, m* is the mode with the smallest angle. The paper's
+   threshold is 5° (this module's default); at 180° every mode is a candidate and m* is simply
+   the lowest-ADE mode (the trainer's default, :mod:`model_export.training.train`).
 3. If the true end point is within ``stationary_m`` of the origin (a stopped vehicle) the
    angle is undefined: every mode is a candidate, so the lowest ADE wins.
 
