@@ -11,8 +11,9 @@ Design points:
 * **Schedule.** AdamW, linear warm-up then cosine decay, driven by *progress* =
   max(elapsed / budget, step / (epochs · steps_per_epoch)), so the decay finishes exactly
   when training stops whichever limit bites. ``--schedule constant --lr 1e-4 --angle-threshold 5``
-  reproduces the paper (Adam 1e-4, no schedule, best mode within 5° of the true end point). With only ``--epochs`` the run is fully deterministic;
-  with a time budget the schedule depends on the machine's speed (the price of fairness).
+  reproduces the paper (Adam 1e-4, no schedule, best mode within 5° of the true end point). With
+  only ``--epochs`` the run is fully deterministic; with a time budget the schedule depends on
+  the machine's speed (the price of fairness).
   Default: peak 3e-3, 10 epochs (Table 1's recipe; the learning-rate comparison is in
   ``reports/training.md``).
 * **Data.** The raster memmap (N, S, S, 3) uint8 is fancy-indexed with sorted random indices
