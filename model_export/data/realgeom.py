@@ -177,12 +177,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     site_ids = None
     try:
-        if args.every < 1 or (args.every != 1 and args.sites_of is None):
-            raise ValueError(f"--every {args.every}: needs --sites-of and a value of at least 1")
-        if args.start != 0 and args.sites_of is None:
-            raise ValueError(f"--start {args.start}: needs --sites-of and --every")
-        if args.sites_of is not None:
+        if args.sites_of is not None:  # sites_of checks --every and --start
             site_ids = sites_of(args.sites_of, args.preset, args.every, args.start)
+        elif args.every != 1:
+            raise ValueError(f"--every {args.every}: needs --sites-of and a value of at least 1")
+        elif args.start != 0:
+            raise ValueError(f"--start {args.start}: needs --sites-of and --every")
         m = build(args.maps, args.out, duration_s=args.duration_s, n_vehicles=args.vehicles, seed=args.seed,
                   preset=args.preset, degraded_share=args.degraded_share, split=args.split, site_ids=site_ids)
     except ValueError as e:
