@@ -2,9 +2,13 @@
 
 Requests are admitted with the number of agents they carry (:meth:`MicroBatcher.admit`), prepare
 their inputs elsewhere, then :meth:`MicroBatcher.infer` enqueues their ``(raster, state)`` arrays
-and awaits the result. One worker thread — the only thread that touches the onnxruntime session —
-takes whole requests from the head of the queue up to ``max_batch`` agents, concatenates them, makes
+and awaits the result. One worker thread takes whole requests from the head of the queue up to ``max_batch`` agents, concatenates them, makes
 ONE call and hands each request its slice back on its event loop.
+
+Idle service: a request of at most ``inline_max_agents`` agents that finds nothing queued, running or being
+prepared beside it runs its call on the calling thread (the event loop; onnxruntime releases the interpreter lock
+while it runs), saving the two thread hops to the worker and back. With anything else in flight it queues as usual,
+so concurrent small requests still share calls.
 
 Waiting: the worker never waits for company when nothing else is on its way. It holds a batch
 that is not full for at most ``max_wait_s`` after its first request was queued, and only while
@@ -131,9 +135,13 @@ class MicroBatcher:
         on_batch: Callable[[int, float], None] | None = None,
         name: str = "mmp-infer",
         backlog: Callable[[], int] | None = None,
+        inline_max_agents: int = 0,
     ) -> None:
-        if max_batch < 1 or max_queue_agents < 1 or max_wait_s < 0:
-            raise ValueError(f"max_batch {max_batch}, max_queue_agents {max_queue_agents} must be >= 1, max_wait_s >= 0")
+        if max_batch < 1 or max_queue_agents < 1 or max_wait_s < 0 or inline_max_agents < 0:
+            raise ValueError(f"max_batch {max_batch}, max_queue_agents {max_queue_agents} must be >= 1, max_wait_s "
+                             f"{max_wait_s} and inline_max_agents {inline_max_agents} >= 0")
+        self.inline_max_agents = inline_max_agents
+        self.inline_calls = 0
         self._run = run
         self.max_batch = max_batch
         self.max_wait_s = max_wait_s
@@ -232,10 +240,37 @@ class MicroBatcher:
             if self._worker_done or self._thread is None:
                 self._cond.notify_all()
                 raise Unavailable("stopping", "the inference worker is not running")
-            self._queue.append(_Job(raster, state, loop, fut))
-            self._queued_agents += ticket.agents
-            self._cond.notify_all()
+            here = (ticket.agents <= self.inline_max_agents and not self._queue and self._running_agents == 0
+                    and self._pending_agents == 0 and (self._backlog is None or self._backlog() == 0))
+            if here:
+                self._running_agents = ticket.agents  # alone: the call runs on this thread (module docstring)
+            else:
+                self._queue.append(_Job(raster, state, loop, fut))
+                self._queued_agents += ticket.agents
+                self._cond.notify_all()
+        if here:
+            return self._run_here(raster, state)
         return await fut
+
+    def _run_here(self, raster: npt.NDArray[np.uint8], state: npt.NDArray[np.float32]) -> BatchOutput:
+        """One idle request's call on the calling thread (``_running_agents`` was set for it under the lock)."""
+        start = time.perf_counter()
+        try:
+            traj, probs = self._run(raster, state)
+        except BaseException:
+            log.exception("inference of one request (%d agents) failed", raster.shape[0])
+            raise
+        finally:
+            with self._cond:
+                self._running_agents = 0
+                self._cond.notify_all()
+        infer_s = time.perf_counter() - start
+        n = int(raster.shape[0])
+        self.batches += 1
+        self.inline_calls += 1
+        if self._on_batch is not None:
+            self._on_batch(n, infer_s)
+        return BatchOutput(traj, probs, 0.0, infer_s, n)
 
     # ---- worker
 

@@ -5,7 +5,8 @@ problems are raised as :class:`service.errors.RequestInvalid` with FastAPI-style
 ``["body", "agents", i, "history", j, field]``, all of a request's problems together (at most ``MAX_ERRORS``).
 
 1. :func:`precheck_request` refuses oversized or duplicate-key bodies before they are materialised;
-   :func:`parse_request` is the schema parse (pydantic: types, ranges, units).
+   :func:`parse_request` is the schema parse (pydantic: types, ranges, units); :func:`parse_checked` gives the
+   answer of the two in that order at the cost of about one parse.
 2. :func:`intake` checks what the schema cannot (the frame's coordinate pairs, duplicate agent ids),
    projects ``wgs84`` positions with the site's :class:`service.geometry.SiteProjection` (headings, CCW from true
    east, get the grid convergence added so they are CCW from the site's +x), and resamples every history onto the
@@ -139,12 +140,7 @@ def precheck_request(body: bytes, max_agents: int, max_states: int) -> None:
 
     Bodies it cannot parse pass through: the schema parse names their problem.
     """
-    objects = 1 + max_agents * (1 + max_states)
-    braces = body.count(b"{")
-    if braces > objects + max_agents * _AGENT_ID_MAX_CHARS + _SITE_ID_MAX_CHARS:
-        raise TooLarge(f"request body holds {braces} '{{' characters; a request of at most {max_agents} agents "
-                       f"(MMP_MAX_AGENTS_PER_REQUEST) with at most {max_states} states each (MMP_MAX_HISTORY_STATES) "
-                       f"holds at most {objects} JSON objects")
+    _brace_bound(body, max_agents, max_states)
     try:
         doc = json.loads(body, object_pairs_hook=_unique_keys)
     except _DuplicateKey as exc:
@@ -167,6 +163,66 @@ def precheck_request(body: bytes, max_agents: int, max_states: int) -> None:
                 break
     if errors:
         raise RequestInvalid(errors)
+
+
+def _brace_bound(body: bytes, max_agents: int, max_states: int) -> None:
+    """:func:`precheck_request`'s first check (413 on more ``{`` than a request of the limits can hold)."""
+    objects = 1 + max_agents * (1 + max_states)
+    braces = body.count(b"{")
+    if braces > objects + max_agents * _AGENT_ID_MAX_CHARS + _SITE_ID_MAX_CHARS:
+        raise TooLarge(f"request body holds {braces} '{{' characters; a request of at most {max_agents} agents "
+                       f"(MMP_MAX_AGENTS_PER_REQUEST) with at most {max_states} states each (MMP_MAX_HISTORY_STATES) "
+                       f"holds at most {objects} JSON objects")
+
+
+#: a key written with white space before its colon: bodies holding one take the exact duplicate-key check
+_SPACED_COLON = (b" :", b"\t:", b"\n:", b"\r:")
+
+
+def _keys_given(value: Any) -> int:
+    """The number of JSON keys a parsed body had (each model's ``model_fields_set``, nested models included)."""
+    if isinstance(value, BaseModel):
+        return len(value.model_fields_set) + sum(_keys_given(getattr(value, k)) for k in value.model_fields_set)
+    if isinstance(value, list):
+        return sum(_keys_given(v) for v in value) if value and isinstance(value[0], BaseModel) else 0
+    return 0
+
+
+def _keys_distinct(body: bytes, parsed: BaseModel) -> bool:
+    """True only when no object of ``body`` names a key twice; False may be a false alarm (then ask the exact check).
+
+    Every key of a body the strict schema accepted is a field of its object, so the body has
+    ``_keys_given(parsed)`` keys unless one repeats (the parser keeps the last). With no white space before any
+    colon, each key ends in one ``":``; the bytes count of ``":`` is that number plus the ``":`` inside string values
+    (false alarms only), so the two counts agree exactly when no key repeats."""
+    if any(p in body for p in _SPACED_COLON):
+        return False
+    return body.count(b'":') == _keys_given(parsed)
+
+
+def parse_checked(body: bytes, schema: type[_Body], max_agents: int, max_states: int) -> _Body:
+    """:func:`precheck_request` then :func:`parse_request`, with the same answer (the precheck's refusal wins over
+    a schema error) for about the cost of the schema parse alone: the standard parser's pass with its per-object
+    hook, several times the schema parse, runs only when the schema parse fails or :func:`_keys_distinct` cannot
+    rule out a repeated key. The parse itself is bounded first (:func:`_brace_bound`)."""
+    _brace_bound(body, max_agents, max_states)
+    try:
+        req = parse_request(body, schema)
+    except RequestInvalid:
+        precheck_request(body, max_agents, max_states)  # its refusal, when it has one, comes first
+        raise
+    if not _keys_distinct(body, req):
+        precheck_request(body, max_agents, max_states)  # names the repeated key (or finds none: a false alarm)
+    agents = getattr(req, "agents", None)
+    if isinstance(agents, list):
+        if len(agents) > max_agents:
+            raise TooLarge(f"{len(agents)} agents in one request; at most {max_agents} are allowed "
+                           "(MMP_MAX_AGENTS_PER_REQUEST)")
+        errors = [_history_too_long(i, len(a.history), max_states) for i, a in enumerate(agents)
+                  if len(a.history) > max_states][:MAX_ERRORS]
+        if errors:
+            raise RequestInvalid(errors)
+    return req
 
 
 def _history_too_long(index: int, states: int, max_states: int) -> dict[str, Any]:

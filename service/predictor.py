@@ -43,7 +43,7 @@ from service.conflicts import Conflict, find_conflicts
 from service.decode import Decoded, decode
 from service.drive_side import mirror_rasters_inplace, mirror_states, needs_mirror
 from service.errors import MapVersionMismatch, RequestInvalid, TooLarge, Unavailable, UnknownSite
-from service.intake import Intake, entry, intake, parse_request, precheck_request
+from service.intake import Intake, entry, intake, parse_checked, parse_request
 from service.maps import SiteMap, load_maps_dir
 from service.metrics import ServiceMetrics
 from service.model import LoadedModel, ModelError, load_model
@@ -242,6 +242,7 @@ class Predictor:
             on_batch=self._on_batch,
             name="mmp-infer" if number == 1 else f"mmp-infer-{number}",
             backlog=backlog,
+            inline_max_agents=self.settings.inline_infer_max_agents,
         )
         mismatch = self.shadow.mismatch(model.spec, model.metadata.drive_side) if self.shadow is not None else None
         if mismatch is not None:
@@ -629,8 +630,8 @@ class Predictor:
             gen.batcher.release(cfut.result()[1])
 
     def _parse(self, body: bytes, route: Route) -> PredictRequest:
-        precheck_request(body, self.settings.max_agents_per_request, self.settings.max_history_states)
-        return parse_request(body, ConflictsRequest if route == "conflicts" else PredictRequest)
+        return parse_checked(body, ConflictsRequest if route == "conflicts" else PredictRequest,
+                             self.settings.max_agents_per_request, self.settings.max_history_states)
 
     def _check(self, req: PredictRequest, route: Route) -> SiteMap:
         """The per-request limits and the site lookup (before any reservation)."""

@@ -46,6 +46,12 @@ class Settings(BaseSettings):
         description="Requests with at most this many agents (and a body up to 16 KiB) are prepared and serialized on "
         "the event loop (well under a millisecond), saving two thread hops; 0 sends every request to the worker threads.",
     )
+    inline_infer_max_agents: int = Field(
+        default=2, ge=0, le=64,
+        description="A request with at most this many agents that finds nothing else queued, running or being prepared "
+        "runs its onnxruntime call on the event loop instead of the batcher's thread, saving two thread hops (about "
+        "0.3 ms); with anything else in flight it is batched as usual. 0: every call on the batcher's thread.",
+    )
 
     # ---- micro-batching and load shedding
     max_batch_agents: int = Field(

@@ -21,10 +21,12 @@ class FakeModel:
         self.delay_s = delay_s
         self.fail = fail
         self.threads: set[str] = set()
+        self.call_threads: list[tuple[int, str]] = []  # (agents, thread) per call
 
     def __call__(self, raster: np.ndarray, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         self.calls.append(int(raster.shape[0]))
         self.threads.add(threading.current_thread().name)
+        self.call_threads.append((int(raster.shape[0]), threading.current_thread().name))
         if self.delay_s:
             time.sleep(self.delay_s)
         if self.fail:
@@ -44,7 +46,7 @@ def _arrays(ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
 def _batcher(model: FakeModel, **kw: float) -> MicroBatcher:
     args = {"max_batch": 8, "max_wait_s": 0.05, "max_queue_agents": 64, **kw}
     b = MicroBatcher(model, max_batch=int(args["max_batch"]), max_wait_s=float(args["max_wait_s"]),
-                     max_queue_agents=int(args["max_queue_agents"]))
+                     max_queue_agents=int(args["max_queue_agents"]), inline_max_agents=int(args.get("inline_max_agents", 0)))
     b.start()
     return b
 
@@ -147,6 +149,44 @@ def test_no_wait_when_nothing_else_is_coming() -> None:
 
     try:
         assert asyncio.run(main()) < 1.0
+    finally:
+        b.stop()
+
+
+def test_a_lone_small_request_runs_on_the_calling_thread() -> None:
+    """Idle: a request of at most inline_max_agents runs where it was awaited; a larger one, or one with another
+    request admitted beside it, goes to the worker (and the two beside each other may share a call)."""
+    model = FakeModel()
+    b = _batcher(model, inline_max_agents=2)
+
+    async def main() -> list[float]:
+        alone = await b.infer(b.admit(2), *_arrays([3, 4]))
+        assert alone.queue_s == 0.0 and alone.batch_agents == 2 and b.running_agents == 0
+        big = await b.infer(b.admit(3), *_arrays([5, 6, 7]))
+        tickets = [b.admit(1), b.admit(1)]
+        pair = await asyncio.gather(*(b.infer(t, *_arrays([i])) for t, i in zip(tickets, (8, 9))))
+        return [float(v) for o in (alone, big, *pair) for v in o.trajectories[:, 0, 0, 0]]
+
+    try:
+        assert asyncio.run(main()) == [3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]
+        here = threading.main_thread().name
+        assert model.call_threads[:2] == [(2, here), (3, "mmp-infer")], model.call_threads
+        assert {t for _, t in model.call_threads[2:]} == {"mmp-infer"} and sum(n for n, _ in model.call_threads) == 7
+        assert b.inline_calls == 1 and b.batches == len(model.calls)
+    finally:
+        b.stop()
+
+
+def test_a_lone_request_that_fails_frees_the_batcher() -> None:
+    b = _batcher(FakeModel(fail=True), inline_max_agents=1)
+
+    async def main() -> None:
+        await b.infer(b.admit(1), *_arrays([1]))
+
+    try:
+        with pytest.raises(RuntimeError, match="boom"):
+            asyncio.run(main())
+        assert b.admitted_agents == 0 and b.running_agents == 0 and b.inline_calls == 0
     finally:
         b.stop()
 

@@ -12,10 +12,11 @@ from service_helpers import REPO, road_heading, road_y, straight_history
 
 from service import response
 from service.decode import START_SKIP_FRACTION, decode, start_skip_m
-from service.errors import RequestInvalid
-from service.intake import intake, parse_request
+from service.errors import RequestInvalid, TooLarge
+from service.intake import intake, parse_checked, parse_request, precheck_request
 from service.maps import SiteMap, load_site_map
 from service.raster import get_preset
+from service.schemas import PredictRequest
 
 SPEC = get_preset("cpu96v2")
 REF = {"name": "m", "version": "1", "sha256": "0" * 64, "modes": 3, "horizon_s": 6.0, "step_s": 0.5}
@@ -35,6 +36,48 @@ def _intake(demo: SiteMap, body: bytes):  # type: ignore[no-untyped-def]
 
 
 # ----------------------------------------------------------------------------- intake
+
+
+def _outcome(fn, body: bytes):  # type: ignore[no-untyped-def]
+    """What a parse gives: the model's dump, or the refusal (its type and what the client reads)."""
+    try:
+        return ("ok", fn(body).model_dump())
+    except RequestInvalid as exc:
+        return ("422", exc.errors)
+    except TooLarge as exc:
+        return ("413", str(exc))
+
+
+def test_parse_checked_answers_as_precheck_then_parse() -> None:
+    """The cheap order gives the answer of the standard one (precheck, then the schema parse) on every kind of body,
+    the false alarms of the duplicate-key count included."""
+    agent = {"agent_id": "a", "history": straight_history(0.0, 0.0, 0.0, n=3)}
+    state = json.dumps(agent["history"][0])[1:-1]
+    bodies = [
+        _req([agent]),
+        _req([agent, {**agent, "agent_id": "b"}], filter_non_drivable=False),
+        _req([{**agent, "agent_id": 'say ":" twice": "'}]),  # ": inside a string (a false alarm)
+        _req([agent]).replace(b'"heading":', b'"heading" :'),  # white space before a colon
+        _req([agent]).replace(state.encode(), (state + ', "x": 5.0').encode(), 1),  # a repeated key in a state
+        _req([agent]).replace(state.encode(), (state + ', "x" : 5.0').encode(), 1),  # ... written with a space
+        _req([agent]).replace(b'"agent_id":', b'"vehicle_type": "pickup", "agent_id":').replace(
+            b'"agent_id": "a"', b'"agent_id": "a", "vehicle_type": "pickup"'),  # repeated in an agent
+        _req([agent] * 3),  # too many agents (413) and repeated agent ids (left to intake)
+        _req([{**agent, "history": straight_history(0.0, 0.0, 0.0, n=5)}]),  # too many states (422)
+        _req([{**agent, "history": straight_history(0.0, 0.0, 0.0, n=5)}] * 3, frame="utm"),  # 413 wins over 422
+        _req([{**agent, "history": []}, agent]).replace(state.encode(), (state + ', "t": 1.0').encode(), 1),
+        b'{"site_id": "demo-pit", "site_id": "other", "agents": []}',
+        b'{"agents": [' + b'{' * 5,  # not JSON
+    ]
+    for body in bodies:
+        def standard(b: bytes) -> PredictRequest:
+            precheck_request(b, 2, 4)
+            return parse_request(b)
+
+        expected = _outcome(standard, body)
+        assert _outcome(lambda b: parse_checked(b, PredictRequest, 2, 4), body) == expected, body
+    assert [_outcome(lambda b: parse_checked(b, PredictRequest, 2, 4), b)[0] for b in bodies] == [
+        "ok", "ok", "ok", "ok", "422", "422", "422", "413", "422", "413", "422", "422", "422"]
 
 
 def test_intake_local_and_wgs84_agree(demo: SiteMap) -> None:
