@@ -16,8 +16,10 @@ problems are raised as :class:`service.errors.RequestInvalid` with FastAPI-style
 
 from __future__ import annotations
 
+import functools
 import json
 import math
+import typing
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -175,29 +177,52 @@ def _brace_bound(body: bytes, max_agents: int, max_states: int) -> None:
                        f"holds at most {objects} JSON objects")
 
 
-#: a key written with white space before its colon: bodies holding one take the exact duplicate-key check
-_SPACED_COLON = (b" :", b"\t:", b"\n:", b"\r:")
+@functools.cache
+def _model_parts(cls: type[BaseModel]) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(fields that can hold models, fields that can hold strings) of a schema class."""
+    def holds(tp: Any, kind: type) -> bool:
+        if isinstance(tp, type) and issubclass(tp, kind):
+            return True
+        return any(holds(a, kind) for a in typing.get_args(tp))
+
+    fields = cls.model_fields.items()
+    return (tuple(n for n, f in fields if holds(f.annotation, BaseModel)),
+            tuple(n for n, f in fields if holds(f.annotation, str)))
 
 
-def _keys_given(value: Any) -> int:
-    """The number of JSON keys a parsed body had (each model's ``model_fields_set``, nested models included)."""
+def _colons_expected(value: Any) -> int:
+    """The ``:`` a parsed body's JSON text must hold: one per key (each model's ``model_fields_set``, nested models
+    included) plus those inside its string values."""
     if isinstance(value, BaseModel):
-        return len(value.model_fields_set) + sum(_keys_given(getattr(value, k)) for k in value.model_fields_set)
-    if isinstance(value, list):
-        return sum(_keys_given(v) for v in value) if value and isinstance(value[0], BaseModel) else 0
+        given = value.model_fields_set
+        nested, strings = _model_parts(type(value))
+        n = len(given)
+        for k in strings:
+            if k in given:
+                v = getattr(value, k)
+                n += v.count(":") if isinstance(v, str) else _colons_expected(v)
+        for k in nested:
+            if k in given:
+                n += _colons_expected(getattr(value, k))
+        return n
+    if isinstance(value, list) and value:
+        head = value[0]
+        if isinstance(head, BaseModel) and _model_parts(type(head)) == ((), ()) and all(type(v) is type(head) for v in value):
+            return sum(len(v.model_fields_set) for v in value)  # e.g. states: keys only
+        return sum(_colons_expected(v) for v in value)
     return 0
 
 
 def _keys_distinct(body: bytes, parsed: BaseModel) -> bool:
     """True only when no object of ``body`` names a key twice; False may be a false alarm (then ask the exact check).
 
-    Every key of a body the strict schema accepted is a field of its object, so the body has
-    ``_keys_given(parsed)`` keys unless one repeats (the parser keeps the last). With no white space before any
-    colon, each key ends in one ``":``; the bytes count of ``":`` is that number plus the ``":`` inside string values
-    (false alarms only), so the two counts agree exactly when no key repeats."""
-    if any(p in body for p in _SPACED_COLON):
+    Every key of a body the strict schema accepted is a field of its object and holds no ``:``, and a number holds
+    none, so the text's colons are one per key plus those written inside string values. A repeated key loses one
+    key and its value's colons from the parsed body, so the counts then differ, unless a string wrote a colon as
+    ``\\u003a`` (one more in the parsed value than in the text): bodies with a ``\\u`` escape take the exact check."""
+    if b"\\u" in body:
         return False
-    return body.count(b'":') == _keys_given(parsed)
+    return body.count(b":") == _colons_expected(parsed)
 
 
 def parse_checked(body: bytes, schema: type[_Body], max_agents: int, max_states: int) -> _Body:

@@ -49,8 +49,9 @@ class Settings(BaseSettings):
     inline_infer_max_agents: int = Field(
         default=2, ge=0, le=64,
         description="A request with at most this many agents that finds nothing else queued, running or being prepared "
-        "runs its onnxruntime call on the event loop instead of the batcher's thread, saving two thread hops (about "
-        "0.3 ms); with anything else in flight it is batched as usual. 0: every call on the batcher's thread.",
+        "runs its onnxruntime call on the event loop instead of the batcher's thread, saving two thread hops (queue "
+        "wait and wake-ups, 0.3-0.5 ms on a 2-core machine); with anything else in flight it is batched as usual. 0: "
+        "every call on the batcher's thread.",
     )
 
     # ---- micro-batching and load shedding

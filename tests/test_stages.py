@@ -68,6 +68,10 @@ def test_parse_checked_answers_as_precheck_then_parse() -> None:
         _req([{**agent, "history": []}, agent]).replace(state.encode(), (state + ', "t": 1.0').encode(), 1),
         b'{"site_id": "demo-pit", "site_id": "other", "agents": []}',
         b'{"agents": [' + b'{' * 5,  # not JSON
+        _req([{**agent, "agent_id": "xCOLONy"}]).replace(b"COLON", b"\\u003a"),  # a colon written as an escape
+        _req([{**agent, "agent_id": "xCOLONy"}]).replace(b"COLON", b"\\u003a").replace(
+            state.encode(), (state + ', "x": 5.0').encode(), 1),  # ... beside a repeated key
+        _req([agent]).replace(b'"agent_id": "a"', b'"agent_id": "p:q", "agent_id": "a"'),  # the lost value held a colon
     ]
     for body in bodies:
         def standard(b: bytes) -> PredictRequest:
@@ -77,7 +81,7 @@ def test_parse_checked_answers_as_precheck_then_parse() -> None:
         expected = _outcome(standard, body)
         assert _outcome(lambda b: parse_checked(b, PredictRequest, 2, 4), body) == expected, body
     assert [_outcome(lambda b: parse_checked(b, PredictRequest, 2, 4), b)[0] for b in bodies] == [
-        "ok", "ok", "ok", "ok", "422", "422", "422", "413", "422", "413", "422", "422", "422"]
+        "ok", "ok", "ok", "ok", "422", "422", "422", "413", "422", "413", "422", "422", "422", "ok", "422", "422"]
 
 
 def test_intake_local_and_wgs84_agree(demo: SiteMap) -> None:

@@ -211,3 +211,29 @@ def test_calibrate_on_a_validation_mix(data: Path, tmp_path: Path) -> None:
     # a cap on the samples would silently drop the extra source: refused, with a clear message
     assert calibrate_main(["--checkpoint", str(out / "best.pt"), "--data", str(data), "--out", str(tmp_path / "c.pt"),
                            "--extra-val", str(extra), "--max-samples", "8"]) == 2
+
+
+def test_average_of_two_runs_is_their_weighted_mean(data: Path, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    from model_export.training.average import main as average_main
+
+    train(small_cfg(data, tmp_path / "a", seed=1))
+    train(small_cfg(data, tmp_path / "b", seed=2))
+    out = tmp_path / "soup" / "best.pt"
+    assert average_main([f"{tmp_path / 'a' / 'best.pt'}:1", f"{tmp_path / 'b' / 'best.pt'}:3", "--out", str(out)]) == 0
+    a = torch.load(tmp_path / "a" / "best.pt", weights_only=True)["model_state"]
+    b = torch.load(tmp_path / "b" / "best.pt", weights_only=True)["model_state"]
+    model, _, extra = load_checkpoint(out)  # a checkpoint like any other
+    soup = model.state_dict()
+    floats = [k for k in b if b[k].is_floating_point()]
+    assert any(not torch.equal(a[k], b[k]) for k in floats)
+    for k in b:
+        want = (0.25 * a[k].double() + 0.75 * b[k].double()).to(b[k].dtype) if k in floats else b[k]
+        assert torch.allclose(soup[k], want, rtol=0, atol=1e-7), k
+    assert "optimizer" not in extra and [p["weight"] for p in extra["averaged_from"]] == [1.0, 3.0]
+
+    train(small_cfg(data, tmp_path / "c", modes=3))
+    capsys.readouterr()
+    assert average_main([f"{tmp_path / 'a' / 'best.pt'}:1", f"{tmp_path / 'c' / 'best.pt'}:1", "--out", str(out)]) == 2
+    assert "model_config" in capsys.readouterr().err
+    assert average_main([f"{tmp_path / 'a' / 'best.pt'}:0", f"{tmp_path / 'b' / 'best.pt'}:1", "--out", str(out)]) == 2
