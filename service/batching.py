@@ -2,8 +2,9 @@
 
 Requests are admitted with the number of agents they carry (:meth:`MicroBatcher.admit`), prepare
 their inputs elsewhere, then :meth:`MicroBatcher.infer` enqueues their ``(raster, state)`` arrays
-and awaits the result. One worker thread takes whole requests from the head of the queue up to ``max_batch`` agents, concatenates them, makes
-ONE call and hands each request its slice back on its event loop.
+and awaits the result. One worker thread takes whole requests from the head of the queue up to
+``max_batch`` agents, concatenates them, makes ONE call and hands each request its slice back on its
+event loop.
 
 Idle service: a request of at most ``inline_max_agents`` agents that finds nothing queued, running or being
 prepared beside it runs its call on the calling thread (the event loop; onnxruntime releases the interpreter lock
@@ -266,11 +267,15 @@ class MicroBatcher:
                 self._cond.notify_all()
         infer_s = time.perf_counter() - start
         n = int(raster.shape[0])
-        self.batches += 1
         self.inline_calls += 1
-        if self._on_batch is not None:
-            self._on_batch(n, infer_s)
+        self._count_call(n, infer_s)
         return BatchOutput(traj, probs, 0.0, infer_s, n)
+
+    def _count_call(self, agents: int, infer_s: float) -> None:
+        """Bookkeeping after every onnxruntime call, on whichever thread made it."""
+        self.batches += 1
+        if self._on_batch is not None:
+            self._on_batch(agents, infer_s)
 
     # ---- worker
 
@@ -321,9 +326,7 @@ class MicroBatcher:
                 traj, probs = self._run(raster, state)
                 infer_s = time.perf_counter() - start
                 total = int(raster.shape[0])
-                self.batches += 1
-                if self._on_batch is not None:
-                    self._on_batch(total, infer_s)
+                self._count_call(total, infer_s)
                 offset = 0
                 for j, a, n in pieces:
                     if j.started is None:

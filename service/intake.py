@@ -153,18 +153,18 @@ def precheck_request(body: bytes, max_agents: int, max_states: int) -> None:
     agents = doc.get("agents") if isinstance(doc, dict) else None
     if not isinstance(agents, list):
         return
-    if len(agents) > max_agents:
-        raise TooLarge(f"{len(agents)} agents in one request; at most {max_agents} are allowed "
+    histories = [a.get("history") if isinstance(a, dict) else None for a in agents]
+    _refuse_counts(len(agents), [len(h) if isinstance(h, list) else 0 for h in histories], max_agents, max_states)
+
+
+def _refuse_counts(agents: int, history_states: list[int], max_agents: int, max_states: int) -> None:
+    """413 for more than ``max_agents`` agents, else 422 naming each history of more than ``max_states`` states."""
+    if agents > max_agents:
+        raise TooLarge(f"{agents} agents in one request; at most {max_agents} are allowed "
                        "(MMP_MAX_AGENTS_PER_REQUEST)")
-    errors = []
-    for i, agent in enumerate(agents):
-        history = agent.get("history") if isinstance(agent, dict) else None
-        if isinstance(history, list) and len(history) > max_states:
-            errors.append(_history_too_long(i, len(history), max_states))
-            if len(errors) >= MAX_ERRORS:
-                break
+    errors = [_history_too_long(i, n, max_states) for i, n in enumerate(history_states) if n > max_states]
     if errors:
-        raise RequestInvalid(errors)
+        raise RequestInvalid(errors[:MAX_ERRORS])
 
 
 def _brace_bound(body: bytes, max_agents: int, max_states: int) -> None:
@@ -240,13 +240,7 @@ def parse_checked(body: bytes, schema: type[_Body], max_agents: int, max_states:
         precheck_request(body, max_agents, max_states)  # names the repeated key (or finds none: a false alarm)
     agents = getattr(req, "agents", None)
     if isinstance(agents, list):
-        if len(agents) > max_agents:
-            raise TooLarge(f"{len(agents)} agents in one request; at most {max_agents} are allowed "
-                           "(MMP_MAX_AGENTS_PER_REQUEST)")
-        errors = [_history_too_long(i, len(a.history), max_states) for i, a in enumerate(agents)
-                  if len(a.history) > max_states][:MAX_ERRORS]
-        if errors:
-            raise RequestInvalid(errors)
+        _refuse_counts(len(agents), [len(a.history) for a in agents], max_agents, max_states)
     return req
 
 
