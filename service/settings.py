@@ -53,6 +53,14 @@ class Settings(BaseSettings):
         "wait and wake-ups, 0.3-0.5 ms on a 2-core machine); with anything else in flight it is batched as usual. 0: "
         "every call on the batcher's thread.",
     )
+    gil_switch_interval_ms: float = Field(
+        default=0.5, gt=0.0, le=100.0,
+        description="The interpreter's thread switch interval while serving (sys.setswitchinterval; Python's own "
+        "default is 5 ms), milliseconds. When the event loop comes back from onnxruntime while a background thread "
+        "(live accuracy, the shadow model, a worker thread) holds the interpreter lock, it waits up to this long for "
+        "it. On a 2-core machine 0.5 ms lowered the 1-agent p50 by 0.15-0.3 ms in two of three side-by-side runs (none in "
+        "the third) and never lowered throughput (docs/model.md, Benchmarks).",
+    )
 
     # ---- micro-batching and load shedding
     max_batch_agents: int = Field(

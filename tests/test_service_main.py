@@ -40,3 +40,24 @@ def test_bad_maps_and_settings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, 
     assert rc == 2 and "MMP_PORT" in err
     rc, err = _run(monkeypatch, capsys, MMP_PORT="8000", MMP_MAX_QUEUE_AGENTS="10", MMP_MAX_AGENTS_PER_REQUEST="20")
     assert rc == 2 and "max_queue_agents" in err
+
+
+def test_gil_switch_interval_is_set_while_serving_and_restored(tmp_path: Path) -> None:
+    import sys
+
+    from service_helpers import demo_maps_dir, fixture_app
+
+    before = sys.getswitchinterval()
+    c = fixture_app(tmp_path, demo_maps_dir(tmp_path / "maps"), gil_switch_interval_ms=0.25)
+    try:
+        assert sys.getswitchinterval() == pytest.approx(0.25e-3)
+        assert c.request("GET", "/health/ready").status_code == 200
+    finally:
+        c.close()
+    assert sys.getswitchinterval() == pytest.approx(before)
+
+
+def test_gil_switch_interval_must_be_positive(monkeypatch: pytest.MonkeyPatch,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    rc, err = _run(monkeypatch, capsys, MMP_GIL_SWITCH_INTERVAL_MS="0")
+    assert rc == 2 and "MMP_GIL_SWITCH_INTERVAL_MS" in err and "greater than 0" in err

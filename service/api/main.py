@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import gc
 import logging
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -38,6 +39,17 @@ def create_app(settings: Settings | None = None, resources: Resources | None = N
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # process-wide: set while the app serves, the interpreter's own value back when it stops
+        switch_before_s = sys.getswitchinterval()
+        sys.setswitchinterval(settings.gil_switch_interval_ms / 1000.0)
+        try:
+            async with serving(app):
+                yield
+        finally:
+            sys.setswitchinterval(switch_before_s)
+
+    @asynccontextmanager
+    async def serving(app: FastAPI) -> AsyncIterator[None]:
         res = resources if resources is not None else await asyncio.to_thread(load_resources, settings)
         predictor = Predictor(res, settings, state.metrics)
         predictor.start()
