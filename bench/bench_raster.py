@@ -2,7 +2,7 @@
 
 A generated ~3 km × 2 km site (thousands of polygon vertices) is written as GeoJSON and
 loaded through the service's loader; then the median per-agent time of ``rasterize`` for the
-``cpu96`` / ``cpu96v2`` and ``paper`` / ``paperv2`` presets (hard and sub-pixel drawing), single and batched (``rasterize_batch``), over agents placed
+``cpu96`` / ``cpu96v2`` / ``cpu96v3`` and ``paper`` / ``paperv2`` presets (hard and sub-pixel drawing; v3 adds the dead-reckoned anchor), single and batched (``rasterize_batch``), over agents placed
 on road centrelines. Run: ``python bench/bench_raster.py [--agents 200]``.
 """
 
@@ -57,7 +57,7 @@ def main() -> int:
         back = (2.5 - t) * 8.0
         hists.append(resample(t, q[0] - back * np.cos(h), q[1] - back * np.sin(h), np.full(6, h), np.full(6, 8.0)))
     sizes = [(9.0, 4.0)] * len(hists)
-    for name in ("cpu96", "cpu96v2", "cpu128", "paper", "paperv2"):
+    for name in ("cpu96", "cpu96v2", "cpu96v3", "cpu128", "paper", "paperv2"):
         spec = get_preset(name)
         rasterize(sm, hists[0], sizes[0], spec)
         single = []

@@ -5,6 +5,10 @@ metres, ``heading`` rad CCW from east, ``speed`` m/s, optional ``accel`` m/s² a
 ``yaw_rate`` rad/s. Output: ``k`` states at a fixed step ``step_s`` ending at the newest
 state (fewer when the history is shorter), positions interpolated linearly and headings on
 the circle. Missing accel / yaw rate are derived by finite differences.
+
+The agent frame's origin (the *anchor*) is the newest position as reported, or, for a raster spec that asks for
+it, the dead-reckoned one (:func:`anchored`): every history position carried forward to the newest time by the
+history's own speeds and headings, then averaged, which takes most GNSS noise out of a fleet feed's newest fix.
 """
 
 from __future__ import annotations
@@ -21,6 +25,8 @@ from service.geometry import wrap_angle
 MAX_SPEED_MPS = 60.0
 DEFAULT_MAX_GAP_S = 2.0
 FIELDS = ("t", "x", "y", "heading", "speed", "accel", "yaw_rate")
+#: Where the agent frame is centred: the newest reported position, or the dead-reckoned mean (:func:`anchored`).
+ANCHORS = ("newest", "dead_reckoned")
 
 
 class HistoryError(ValueError):
@@ -49,6 +55,8 @@ class ResampledHistory:
     speed: npt.NDArray[np.float64]
     accel: npt.NDArray[np.float64]
     yaw_rate: npt.NDArray[np.float64]
+    #: What the newest ``x``/``y`` are: "newest" = as reported (resampled), "dead_reckoned" = :func:`anchored`'s.
+    anchor: str = "newest"
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -230,6 +238,39 @@ def resample(
         accel=interp(aa),
         yaw_rate=interp(ww),
     )
+
+
+def dead_reckoned_position(h: ResampledHistory) -> tuple[float, float]:
+    """(x_m, y_m) of the newest time estimated from the whole history: each state's position carried forward to the
+    newest state's time by the history's velocities (speed along heading, trapezoid between grid states), then the
+    mean over the states. With independent position noise of σ per state the estimate's noise is about σ/√n; a clean
+    history gives back its newest position to within the trapezoid's error (millimetres at the model's 0.5 s grid)."""
+    n = len(h)
+    if n == 1:
+        return float(h.x[0]), float(h.y[0])
+    vx, vy = h.speed * np.cos(h.heading), h.speed * np.sin(h.heading)
+    dt = np.diff(h.t)
+    # carried[i] = displacement from state i to the newest state = sum of the trapezoid steps i … n−2
+    carried_x = np.cumsum((0.5 * (vx[:-1] + vx[1:]) * dt)[::-1])[::-1]
+    carried_y = np.cumsum((0.5 * (vy[:-1] + vy[1:]) * dt)[::-1])[::-1]
+    return (float((np.sum(h.x[:-1] + carried_x) + h.x[-1]) / n),
+            float((np.sum(h.y[:-1] + carried_y) + h.y[-1]) / n))
+
+
+def anchored(h: ResampledHistory, anchor: str) -> ResampledHistory:
+    """``h`` with its newest position moved to the ``anchor`` (:data:`ANCHORS`); headings, speeds and the older
+    states are kept. Idempotent: a history already anchored so comes back as it is. ``ValueError`` for an unknown
+    anchor or for re-anchoring a history anchored otherwise."""
+    if anchor not in ANCHORS:
+        raise ValueError(f"anchor {anchor!r} is not one of {ANCHORS}")
+    if h.anchor == anchor:
+        return h
+    if h.anchor != "newest":
+        raise ValueError(f"the history is already anchored {h.anchor!r}; it cannot be re-anchored {anchor!r}")
+    x_m, y_m = dead_reckoned_position(h)
+    x, y = h.x.copy(), h.y.copy()
+    x[-1], y[-1] = x_m, y_m
+    return ResampledHistory(h.t, x, y, h.heading, h.speed, h.accel, h.yaw_rate, anchor=anchor)
 
 
 def resample_states(states: Sequence[dict[str, float | None]], **kwargs: float | int) -> ResampledHistory:

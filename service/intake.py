@@ -28,7 +28,7 @@ import numpy.typing as npt
 from pydantic import BaseModel, ValidationError
 
 from service.errors import RequestInvalid, TooLarge
-from service.history import MAX_SPEED_MPS, HistoryError, ResampledHistory, resample
+from service.history import MAX_SPEED_MPS, HistoryError, ResampledHistory, anchored, resample
 from service.maps import SiteMap
 from service.raster import RasterSpec
 from service.schemas import (
@@ -309,8 +309,9 @@ def intake(req: PredictRequest, site: SiteMap, spec: RasterSpec, *, max_history_
     warnings: list[list[dict[str, str]]] = []
     for i, (agent, c) in enumerate(zip(req.agents, cols)):
         try:
-            h = resample(c["t"], c["x"], c["y"], c["heading"], c["speed"], c["accel"], c["yaw_rate"],
-                         steps=spec.history_steps, step_s=spec.history_step_s, max_gap_s=max_gap_s)
+            h = anchored(resample(c["t"], c["x"], c["y"], c["heading"], c["speed"], c["accel"], c["yaw_rate"],
+                                  steps=spec.history_steps, step_s=spec.history_step_s, max_gap_s=max_gap_s),
+                         spec.anchor)
         except HistoryError as exc:
             loc: list[str | int] = ["body", "agents", i, "history"]
             if exc.index is not None:

@@ -22,18 +22,25 @@ Two versions of the drawing (``RasterSpec.version``, part of the model file):
   to the raster's pixel size (computed once per site and pixel size) and sampled bilinearly;
   a box's coverage of a pixel is the exact overlap of the box with a pixel-sized square
   centred on the pixel and aligned with the box (separable, closed form).
+
+The anchor (``RasterSpec.anchor``, part of the model file too): the image is centred on the newest reported
+position, or (presets ``*v3``) on the dead-reckoned one (:func:`service.history.anchored`), where the newest box is
+drawn as well. Every mode starts there, so the service and the sample builder take the agent frame's origin from
+the same function.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from service.history import anchored
 
 if TYPE_CHECKING:
     from service.history import ResampledHistory
@@ -56,6 +63,12 @@ class RasterSpec(BaseModel):
     fade_delta: float = Field(ge=0.0, le=1.0, description="Brightness drop per step back (paper δ = 0.1).")
     version: int = Field(default=1, ge=1, le=2,
                          description="Drawing: 1 = hard pixels (thresholded), 2 = sub-pixel fractional coverage.")
+    anchor: Literal["newest", "dead_reckoned"] = Field(
+        default="newest",
+        description="The agent frame's origin (raster centre, start of every mode): 'newest' = the newest reported "
+                    "position; 'dead_reckoned' = every history position carried forward to the newest time by the "
+                    "history's speeds and headings, averaged (service.history.anchored). Heading is the newest "
+                    "reported either way.")
 
     @model_validator(mode="after")
     def _agent_inside(self) -> "RasterSpec":
@@ -87,10 +100,12 @@ class RasterSpec(BaseModel):
         return np.stack([(v0 - q[..., 1]) * self.pixel_size_m, (u0 - q[..., 0]) * self.pixel_size_m], axis=-1)
 
 
-def _preset(name: str, size_px: int, pixel_size_m: float, version: int = 1) -> RasterSpec:
+def _preset(name: str, size_px: int, pixel_size_m: float, version: int = 1,
+            anchor: Literal["newest", "dead_reckoned"] = "newest") -> RasterSpec:
     return RasterSpec(
         name=name,
         version=version,
+        anchor=anchor,
         size_px=size_px,
         pixel_size_m=pixel_size_m,
         agent_px=(size_px / 2.0, size_px / 4.0),
@@ -111,8 +126,12 @@ PRESETS: dict[str, RasterSpec] = {
     "paperv2": _preset("paperv2", 1200, 0.1, version=2),
     "cpu96v2": _preset("cpu96v2", 96, 1.0, version=2),
     "cpu128v2": _preset("cpu128v2", 128, 0.75, version=2),
+    # version 3: version 2 centred on the dead-reckoned newest position (service.history.anchored)
+    "paperv3": _preset("paperv3", 1200, 0.1, version=2, anchor="dead_reckoned"),
+    "cpu96v3": _preset("cpu96v3", 96, 1.0, version=2, anchor="dead_reckoned"),
+    "cpu128v3": _preset("cpu128v3", 128, 0.75, version=2, anchor="dead_reckoned"),
 }
-DEFAULT_PRESET = "cpu96v2"
+DEFAULT_PRESET = "cpu96v3"
 
 
 def get_preset(name: str) -> RasterSpec:
@@ -340,7 +359,7 @@ def draw_history(
     ``cv2.fillPoly`` call per box, so overlapping boxes never cancel out (even-odd fill). Version 2: each box
     is composited over what is below with its fractional coverage α: colour ← α·box + (1 − α)·below.
     """
-    boxes = _history_boxes(history, vehicle_size_m, spec)
+    boxes = _history_boxes(anchored(history, spec.anchor), vehicle_size_m, spec)
     if spec.version == 1:
         _draw_history_hard(image, boxes, spec)
     else:
@@ -356,7 +375,8 @@ def rasterize(
 ) -> npt.NDArray[np.uint8]:
     """The model input for one agent: (S, S, 3) uint8 RGB, agent-centred, heading up.
 
-    ``history`` is on the model grid (site frame); ``vehicle_size_m`` = (length, width).
+    ``history`` is on the model grid (site frame), as reported or already :func:`service.history.anchored` to
+    ``spec.anchor`` (the raster is centred there either way); ``vehicle_size_m`` = (length, width).
     ``out`` (S, S, 3) may be given to write in place (batched form, memmaps).
     """
     length_m, width_m = vehicle_size_m
@@ -364,6 +384,7 @@ def rasterize(
         raise ValueError(f"vehicle_size_m {vehicle_size_m!r} must be positive finite (length, width)")
     if len(history) > spec.history_steps:
         raise ValueError(f"history has {len(history)} states; the spec draws at most {spec.history_steps}")
+    history = anchored(history, spec.anchor)
     mask = rasterize_map(site_map, history.newest_pose, spec)
     img = out if out is not None else np.empty((spec.size_px, spec.size_px, 3), dtype=np.uint8)
     if img.shape != (spec.size_px, spec.size_px, 3):

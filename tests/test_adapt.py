@@ -125,21 +125,25 @@ def test_fine_tuning_starts_from_the_checkpoint_and_keeps_its_config() -> None:
         return SampleSet("train", spec, {"step_s": 0.5}, arrays, np.zeros((4, spec.size_px, spec.size_px, 3), np.uint8))
 
     cfg = TrainConfig(data="d", out="o", init_from="models/default.pt", drive_side="right")
-    model, mcfg = _init_model(cfg, samples("cpu96v2"))
     base, base_cfg, _ = load_checkpoint("models/default.pt")
+    own = str(base_cfg.raster_preset)
+    model, mcfg = _init_model(cfg, samples(own))
     assert mcfg == base_cfg  # normalisation, temperature, drive side: the base's, not the new data's
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), base.state_dict().values()))
     with pytest.raises(ValueError, match="raster preset"):
         _init_model(cfg, samples("cpu96"))
+    # the same drawing centred on the other anchor: a fine-tune may re-centre the model
+    other = {"cpu96v2": "cpu96v3", "cpu96v3": "cpu96v2"}[own]
+    assert _init_model(cfg, samples(other))[1].raster_preset == other
     with pytest.raises(ValueError, match="modes"):
         _init_model(TrainConfig(data="d", out="o", init_from="models/default.pt", drive_side="right", modes=3),
-                    samples("cpu96v2"))
+                    samples(own))
     with pytest.raises(ValueError, match="drive side"):
-        _init_model(TrainConfig(data="d", out="o", init_from="models/default.pt", drive_side="left"), samples("cpu96v2"))
+        _init_model(TrainConfig(data="d", out="o", init_from="models/default.pt", drive_side="left"), samples(own))
     unsided = TrainConfig(data="d", out="o", init_from="models/default.pt")  # no --drive-side: the base's is kept
     _inherit_drive_side(unsided)
     assert unsided.drive_side == base_cfg.drive_side == "right"
-    _init_model(unsided, samples("cpu96v2"))
+    _init_model(unsided, samples(own))
 
 
 def test_cli_refuses_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -240,9 +244,11 @@ def test_adapt_on_logs_gate_refuses_without_writing_then_force_exports(
     assert doc["exit_status"] == 3 and doc["export"] is None and not doc["gate"]["export"]
     assert doc["mode"] == "logs + simulation" and doc["data"]["sources"]["logs"]["tracks"] == len(np.unique(logs["track_id"]))
     assert doc["data"]["sources"]["simulation"]["used_for_training"] > 0
-    with np.load(work / "samples" / "cpu96v2" / "test.npz") as z:
+    (samples,) = (work / "samples").iterdir()  # one preset: the base model's
+    assert samples.name == doc["base"]["raster_preset"]
+    with np.load(samples / "test.npz") as z:
         assert len(z["track_id"]) and z["track_id"].max() < SIM_TRACK_BASE  # held out: the logs only
-    with np.load(work / "samples" / "cpu96v2" / "train.npz") as z:
+    with np.load(samples / "train.npz") as z:
         assert (z["track_id"] >= SIM_TRACK_BASE).any() and (z["track_id"] < SIM_TRACK_BASE).any()
 
     assert main([*args, "--force", "--report-dir", str(tmp_path / "forced")]) == 0

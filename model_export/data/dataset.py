@@ -9,7 +9,9 @@ maps become samples in the format of :mod:`model_export.data.samples`:
   :func:`service.history.resample` — the function the service runs on a request — so a
   vehicle that just appeared has a shorter history, as in serving;
 * the future is ``H`` positions at ``t + step·(1..H)`` (linear interpolation of the logged
-  positions), in the agent frame of the newest resampled pose;
+  positions), in the agent frame of the newest resampled pose, its position anchored as the preset says
+  (:func:`service.history.anchored`: as reported, or dead-reckoned), the service's own anchor; the stored
+  history stays as reported;
 * rasters are drawn by :func:`service.raster.rasterize` from maps loaded by
   :func:`service.maps.load_site_map`, the service's own loader.
 
@@ -30,7 +32,7 @@ import math
 import zlib
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -40,7 +42,7 @@ import numpy.typing as npt
 from model_export.data.feeds import FeedMix, degrade
 from model_export.data.samples import MANOEUVRES, SPLITS, VEHICLE_TYPES
 from service.geometry import site_to_agent
-from service.history import HistoryError, resample
+from service.history import HistoryError, anchored, resample
 from service.maps import SiteMap, load_maps_dir
 from service.raster import DEFAULT_PRESET, RasterSpec, get_preset, rasterize
 
@@ -71,6 +73,9 @@ class ExtractConfig:
     #: The share of histories degraded as a fleet feed sends them, and how (:mod:`model_export.data.feeds`).
     feeds: FeedMix = field(default_factory=FeedMix)
     feed_seed: int = 0
+    #: The agent frame's origin of each sample (``pose``, the frame of ``future``): the raster spec's anchor
+    #: (:data:`service.history.ANCHORS`); :func:`build_samples` takes it from the preset.
+    anchor: str = "newest"
 
 
 @dataclass
@@ -80,21 +85,26 @@ class RawSamples:
     arrays: dict[str, npt.NDArray[Any]]
     site_ids: list[str]  # per-sample site id, parallel to the arrays
     skipped: Counter[str] = field(default_factory=Counter)
+    anchor: str = "newest"  # ExtractConfig.anchor the samples were cut with: their pose and future frame
 
     def __len__(self) -> int:
         return int(self.arrays["state"].shape[0])
 
     def subset(self, idx: npt.NDArray[np.int64]) -> "RawSamples":
-        return RawSamples({k: v[idx] for k, v in self.arrays.items()}, [self.site_ids[i] for i in idx], self.skipped)
+        return RawSamples({k: v[idx] for k, v in self.arrays.items()}, [self.site_ids[i] for i in idx], self.skipped,
+                          self.anchor)
 
     @staticmethod
     def concat(parts: Sequence["RawSamples"]) -> "RawSamples":
-        """The samples of ``parts`` one after the other (their skip counts added up)."""
+        """The samples of ``parts`` one after the other (their skip counts added up; one anchor for all)."""
+        anchors = sorted({p.anchor for p in parts})
+        if len(anchors) > 1:
+            raise ValueError(f"samples cut with different anchors {anchors} cannot be concatenated")
         skipped: Counter[str] = Counter()
         for p in parts:
             skipped.update(p.skipped)
         arrays = {k: np.concatenate([p.arrays[k] for p in parts]) for k in parts[0].arrays}
-        return RawSamples(arrays, [s for p in parts for s in p.site_ids], skipped)
+        return RawSamples(arrays, [s for p in parts for s in p.site_ids], skipped, anchors[0] if anchors else "newest")
 
 
 def classify_manoeuvre(future_agent_m: npt.NDArray[np.float64], speeds_mps: npt.NDArray[np.float64]) -> str:
@@ -194,7 +204,7 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
                 continue
             fx, fy = np.interp(ft, t, x), np.interp(ft, t, y)
             fsp = np.interp(ft, t, sp)
-            pose = rh.newest_pose
+            pose = anchored(rh, cfg.anchor).newest_pose  # the stored history stays as reported (the baselines')
             fut_site = np.stack([fx, fy], axis=1)
             fut_agent = site_to_agent(fut_site, pose[:2], pose[2])
             hist = np.full((k, 7), np.nan, dtype=np.float32)
@@ -223,7 +233,7 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
     arrays: dict[str, npt.NDArray[Any]] = {}
     for key, vals in out.items():
         arrays[key] = np.asarray(vals, dtype=dtypes[key]) if vals else np.zeros(shapes.get(key, (0,)), dtype=dtypes[key])
-    return RawSamples(arrays, site_ids, skipped)
+    return RawSamples(arrays, site_ids, skipped, cfg.anchor)
 
 
 def split_sites(site_ids: Sequence[str], seed: int, fractions: tuple[float, float, float] = (0.70, 0.15, 0.15),
@@ -346,13 +356,18 @@ def sample_history(arrays: dict[str, npt.NDArray[Any]], i: int) -> "ResampledHis
 
     hl = int(arrays["history_len"][i])
     rows = arrays["history"][i, -hl:].astype(np.float64)
-    return ResampledHistory(*(rows[:, c].copy() for c in range(7)))
+    t, x, y, heading, speed, accel, yaw_rate = (rows[:, c].copy() for c in range(7))
+    return ResampledHistory(t, x, y, heading, speed, accel, yaw_rate)
 
 
 def render_split(
     raw: RawSamples, sites: dict[str, SiteMap], spec: RasterSpec, raster_path: Path, progress: bool = True
 ) -> None:
-    """Rasterize every sample of ``raw`` into a raw uint8 memmap at ``raster_path`` (N, S, S, 3)."""
+    """Rasterize every sample of ``raw`` into a raw uint8 memmap at ``raster_path`` (N, S, S, 3). ``ValueError`` if the
+    samples were cut for another anchor than ``spec``'s (their poses would not be the rasters' centres)."""
+    if raw.anchor != spec.anchor:
+        raise ValueError(f"samples cut with anchor {raw.anchor!r} cannot be drawn with preset {spec.name!r} "
+                         f"(anchor {spec.anchor!r}): cut them with ExtractConfig(anchor={spec.anchor!r})")
     n = len(raw)
     s = spec.size_px
     if n == 0:
@@ -392,7 +407,7 @@ def build_samples(
     left-hand and pad-dominated sites too.
     """
     spec = get_preset(preset)
-    cfg = cfg or ExtractConfig(history_steps=spec.history_steps, step_s=spec.history_step_s)
+    cfg = replace(cfg or ExtractConfig(history_steps=spec.history_steps, step_s=spec.history_step_s), anchor=spec.anchor)
     sites = load_maps_dir(maps_dir)
     raw = extract_samples(cols, cfg)
     unknown = sorted(set(raw.site_ids) - set(sites))

@@ -15,7 +15,10 @@ evaluation. One folder per raster preset: ``DATA/samples/<preset>/``, holding fo
                                   accel_mps2, yaw_rate_radps; rows before the first real state
                                   are NaN (short histories are front-padded)
   history_len    int16 (N,)       number of real rows in ``history`` (1..k)
-  pose           float64 (N, 3)   newest x_m, y_m, heading_rad in the site frame
+  pose           float64 (N, 3)   the agent frame's origin, site frame: x_m, y_m of the newest
+                                  position anchored as the preset says (as reported, or
+                                  dead-reckoned: :func:`service.history.anchored`), heading_rad
+                                  of the newest state. ``history`` stays as reported
   future         float32 (N, H, 2) ground-truth future positions, **agent frame**, metres
   future_site    float64 (N, H, 2) the same in the site frame
   site           int16 (N,)       index into ``meta.json``'s ``sites``

@@ -26,6 +26,7 @@ import numpy.typing as npt
 from model_export.data.dataset import sample_history
 from model_export.data.samples import SampleSet
 from service.geometry import agent_to_site_batch
+from service.history import anchored
 from service.maps import SiteMap
 from service.raster import rasterize
 
@@ -57,7 +58,7 @@ def perturbed(ds: SampleSet, sites: dict[str, SiteMap], site_names: list[str], i
         h.heading[-1] = math.remainder(h.heading[-1] + dheading_rad, 2 * math.pi)
         site = sites[site_names[int(ds.arrays["site"][i])]]
         rasterize(site, h, (float(ds.arrays["length_m"][i]), float(ds.arrays["width_m"][i])), ds.spec, out=rasters[k])
-        pose[k] = (h.x[-1], h.y[-1], h.heading[-1])
+        pose[k] = anchored(h, ds.spec.anchor).newest_pose  # the frame the raster is drawn in
     return _subset(ds, idx, rasters, pose)
 
 

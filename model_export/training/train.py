@@ -59,6 +59,7 @@ from model_export.training.network import (
     save_checkpoint,
 )
 from service.drive_side import mirror_agent_xy, mirror_states
+from service.raster import RasterSpec, get_preset
 
 
 @dataclass
@@ -243,6 +244,16 @@ def _model_config(cfg: TrainConfig, train: SampleSet) -> ModelConfig:
     )
 
 
+def recentred(preset: str | None, spec: RasterSpec) -> bool:
+    """Whether raster preset ``preset`` draws exactly as ``spec`` and differs only in its anchor (``RasterSpec.anchor``):
+    a checkpoint trained on it may be fine-tuned on (and served with) ``spec``."""
+    try:
+        old = get_preset(preset or "")
+    except ValueError:
+        return False
+    return old.model_copy(update={"name": spec.name, "anchor": spec.anchor}) == spec
+
+
 def _init_model(cfg: TrainConfig, train: SampleSet) -> tuple[MTPNet, ModelConfig]:
     """The checkpoint ``cfg.init_from`` to fine-tune: its weights and its config, checked against ``cfg`` and the data."""
     model, mcfg, _ = load_checkpoint(str(cfg.init_from))
@@ -252,8 +263,10 @@ def _init_model(cfg: TrainConfig, train: SampleSet) -> tuple[MTPNet, ModelConfig
         if getattr(mcfg, k) != v:
             raise ValueError(f"--init {cfg.init_from}: {k} = {getattr(mcfg, k)!r}, the run needs {v!r}")
     if mcfg.raster_preset != train.spec.name:
-        raise ValueError(f"--init {cfg.init_from}: trained on raster preset {mcfg.raster_preset!r}, {cfg.data} holds "
-                         f"{train.spec.name!r}")
+        if not recentred(mcfg.raster_preset, train.spec):
+            raise ValueError(f"--init {cfg.init_from}: trained on raster preset {mcfg.raster_preset!r}, {cfg.data} holds "
+                             f"{train.spec.name!r}")
+        mcfg.raster_preset = train.spec.name  # the same drawing centred on another anchor: the fine-tune re-centres it
     if mcfg.drive_side is None:  # a checkpoint from before drive-side canonicalisation: it was served this side
         mcfg.drive_side = cfg.drive_side
     elif cfg.drive_side != mcfg.drive_side:

@@ -1,0 +1,96 @@
+"""``python -m model_export.data.recut``: cut a built dataset's samples again for another raster preset.
+
+A dataset folder (``model_export.generate`` or ``model_export.data.realgeom``) holds its tracks, its maps and
+``samples/<preset>/``. A preset that centres the agent frame elsewhere (``RasterSpec.anchor``) or draws otherwise
+needs the samples cut and rendered again, from the same tracks with the same extraction settings and the same
+split: this reads them from the existing samples (``meta.json``: seed, stride, sites per split) and the manifest
+(the degraded-feed share), writes ``samples/<new preset>/`` beside the old one and adds it to the manifest.
+
+The samples must come out the same apart from their frame: same windows, same degraded feeds, same histories as
+reported. That is checked against the source preset, and a mismatch (different settings than the source was cut
+with) is an error, not a new dataset.
+
+    python -m model_export.data.recut --data data/default --preset cpu96v3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model_export.data.dataset import ExtractConfig, extract_samples, write_samples
+from model_export.data.feeds import FeedMix
+from model_export.data.samples import SPLITS
+from service.maps import load_maps_dir
+from service.raster import get_preset
+
+#: Arrays that do not depend on the frame: they must agree with the source preset's exactly.
+SAME_ARRAYS = ("track_id", "t", "vehicle", "degraded", "history", "history_len", "state", "future_site")
+
+
+def recut(data: Path, preset: str, source_preset: str | None = None, progress: bool = True) -> dict[str, Any]:
+    """Write ``data/samples/<preset>/`` from the tracks and settings of ``data/samples/<source_preset>/`` (default:
+    the manifest's first); returns the new samples' meta. ``ValueError`` if the samples differ beyond their frame."""
+    from model_export.generate import DEFAULT_DEGRADED_SHARE
+    from model_export.world.tracks_io import read_tracks
+
+    manifest_path = data / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    src = source_preset or next(iter(manifest.get("samples", {})), None)
+    if src is None:
+        raise ValueError(f"{manifest_path} names no samples to cut again")
+    if src == preset:
+        raise ValueError(f"{data}: samples/{preset} is the source itself")
+    src_dir = data / "samples" / src
+    src_meta = json.loads((src_dir / "meta.json").read_text())
+    spec = get_preset(preset)
+    src_spec = src_meta["raster_spec"]
+    if (spec.history_steps, spec.history_step_s) != (src_spec["history_steps"], src_spec["history_step_s"]):
+        raise ValueError(f"preset {preset!r} has another history grid than {src!r}: cut new samples instead")
+    share = float(manifest.get("degraded_share", DEFAULT_DEGRADED_SHARE))
+    cfg = ExtractConfig(history_steps=spec.history_steps, step_s=spec.history_step_s,
+                        horizon_steps=int(src_meta["horizon_steps"]), stride_s=float(src_meta["stride_s"]),
+                        feeds=FeedMix(share=share), feed_seed=int(src_meta["seed"]), anchor=spec.anchor)
+    sites = load_maps_dir(data / "maps")
+    cols = read_tracks(data / manifest.get("tracks_file", "tracks.parquet"),
+                       projections={k: v.projection for k, v in sites.items()})
+    raw = extract_samples(cols, cfg)
+    names: dict[str, list[str]] = {k: list(v) for k, v in src_meta["sites"].items()}
+    site_arr = np.asarray(raw.site_ids)
+    parts = {split: np.flatnonzero(np.isin(site_arr, names.get(split, []))) if len(site_arr) else np.zeros(0, np.int64)
+             for split in SPLITS}
+    meta = write_samples(raw, parts, sites, data / "samples", spec, cfg, seed=int(src_meta["seed"]),
+                         dataset_hash=src_meta.get("dataset_hash", ""), progress=progress, site_names=names,
+                         extra_meta={"cut_again_from": src})
+    new_dir = data / "samples" / preset
+    for split in SPLITS:
+        with np.load(src_dir / f"{split}.npz") as old, np.load(new_dir / f"{split}.npz") as new:
+            for key in SAME_ARRAYS:
+                if key in old and not np.array_equal(old[key], new[key], equal_nan=old[key].dtype.kind == "f"):
+                    raise ValueError(f"{split}: {key} differs from samples/{src}: the source was cut with other "
+                                     f"settings (degraded share {share}?); {new_dir} is not a re-cut of it")
+    manifest.setdefault("samples", {})[preset] = f"samples/{preset}"
+    manifest_path.write_text(json.dumps(manifest, indent=2))
+    return meta
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m model_export.data.recut", description=__doc__.split("\n")[0])
+    ap.add_argument("--data", required=True, type=Path, help="dataset folder (manifest.json, tracks, maps/, samples/)")
+    ap.add_argument("--preset", required=True, help="raster preset to cut and render the samples for")
+    ap.add_argument("--from", dest="source", default=None, help="source samples preset (default: the manifest's first)")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    meta = recut(args.data, args.preset, args.source)
+    print(json.dumps({k: v["samples"] for k, v in meta["counts"].items()}), f"in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

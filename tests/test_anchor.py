@@ -1,0 +1,176 @@
+"""The agent frame's anchor (``RasterSpec.anchor``): the dead-reckoned newest position, and that the rasterizer, the
+service's intake, the sample builder and the re-cut of a dataset all take the frame from the same function."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from service_helpers import REPO
+from shapely.geometry import box
+
+from model_export.data.dataset import ExtractConfig, build_samples, extract_samples, render_split, sample_history
+from model_export.data.feeds import FeedMix
+from model_export.data.recut import recut
+from model_export.data.samples import SampleSet
+from model_export.world.tracks_io import write_tracks
+from service.geometry import site_to_agent_batch
+from service.history import ResampledHistory, anchored, dead_reckoned_position, resample
+from service.intake import intake, parse_request
+from service.maps import load_site_map
+from service.raster import RasterSpec, get_preset, rasterize
+from tests.conftest import map_doc, write_map
+
+V2, V3 = get_preset("cpu96v2"), get_preset("cpu96v3")
+
+
+def _arc(n: int = 6, v_mps: float = 8.0, yaw_rate: float = 0.0, dt: float = 0.5, noise_m: float = 0.0,
+         rng: np.random.Generator | None = None) -> ResampledHistory:
+    """A history on a circle (a line for yaw rate 0) at constant speed, positions exact or with white noise."""
+    t = dt * np.arange(n, dtype=np.float64)
+    heading = 0.3 + yaw_rate * t
+    if yaw_rate:
+        x = v_mps / yaw_rate * (np.sin(heading) - math.sin(0.3))
+        y = -v_mps / yaw_rate * (np.cos(heading) - math.cos(0.3))
+    else:
+        x, y = v_mps * t * math.cos(0.3), v_mps * t * math.sin(0.3)
+    if noise_m:
+        assert rng is not None
+        x, y = x + rng.normal(0, noise_m, n), y + rng.normal(0, noise_m, n)
+    return resample(t, x + 100.0, y - 50.0, heading, np.full(n, v_mps), steps=n, step_s=dt)
+
+
+def test_clean_histories_keep_their_newest_position() -> None:
+    line = _arc()
+    assert dead_reckoned_position(line) == pytest.approx(line.newest_pose[:2], abs=1e-9)
+    turn = _arc(yaw_rate=0.25)  # a 32 m radius turn at 8 m/s: the trapezoid's error only
+    assert math.dist(dead_reckoned_position(turn), turn.newest_pose[:2]) < 0.02
+    one = _arc(n=1)
+    assert dead_reckoned_position(one) == one.newest_pose[:2]
+
+
+def test_noisy_newest_position_is_averaged() -> None:
+    """White position noise of σ per state: the dead-reckoned anchor's error is about σ/√n, the newest fix's σ."""
+    rng = np.random.default_rng(0)
+    err_new, err_dr = [], []
+    for _ in range(400):
+        clean, noisy = _arc(yaw_rate=0.1), _arc(yaw_rate=0.1, noise_m=1.0, rng=rng)
+        err_new.append(math.dist(noisy.newest_pose[:2], clean.newest_pose[:2]))
+        err_dr.append(math.dist(dead_reckoned_position(noisy), clean.newest_pose[:2]))
+    rms_new, rms_dr = math.sqrt(np.mean(np.square(err_new))), math.sqrt(np.mean(np.square(err_dr)))
+    assert rms_new == pytest.approx(math.sqrt(2), rel=0.1)
+    assert rms_dr == pytest.approx(math.sqrt(2 / 6), rel=0.15)
+
+
+def test_anchored_moves_only_the_newest_position_once() -> None:
+    h = _arc(noise_m=1.0, rng=np.random.default_rng(1))
+    a = anchored(h, "dead_reckoned")
+    assert a.anchor == "dead_reckoned" and h.anchor == "newest"
+    assert (a.x[-1], a.y[-1]) == pytest.approx(dead_reckoned_position(h))
+    np.testing.assert_array_equal(a.x[:-1], h.x[:-1])
+    np.testing.assert_array_equal(a.heading, h.heading)
+    assert anchored(a, "dead_reckoned") is a and anchored(h, "newest") is h
+    with pytest.raises(ValueError, match="re-anchored 'newest'"):
+        anchored(a, "newest")
+    with pytest.raises(ValueError, match="'centroid' is not one of"):
+        anchored(h, "centroid")
+
+
+def test_spec_anchor_is_validated_and_defaults_to_newest() -> None:
+    doc = V2.model_dump(mode="json")
+    doc.pop("anchor")
+    assert RasterSpec.model_validate(doc).anchor == "newest"  # a model file from before the anchor existed
+    with pytest.raises(ValueError, match="anchor"):
+        RasterSpec.model_validate({**doc, "anchor": "centroid"})
+    assert V3.model_copy(update={"anchor": "newest", "name": "cpu96v2"}) == V2  # v3 draws as v2, elsewhere centred
+
+
+def test_rasterizer_centres_on_the_anchor() -> None:
+    site = load_site_map(Path(REPO) / "maps" / "demo-pit.geojson")
+    h = _arc(noise_m=1.0, rng=np.random.default_rng(2))
+    h = ResampledHistory(h.t, h.x - 350.0, h.y + 45.0, h.heading, h.speed, h.accel, h.yaw_rate)  # on the demo road
+    a = anchored(h, "dead_reckoned")
+    v3 = rasterize(site, h, (9.0, 4.0), V3)
+    np.testing.assert_array_equal(v3, rasterize(site, a, (9.0, 4.0), V3))  # given anchored or not: the same image
+    # the same as drawing, with the reported anchor, a history whose newest position is the dead-reckoned one
+    moved = ResampledHistory(a.t, a.x, a.y, a.heading, a.speed, a.accel, a.yaw_rate)
+    np.testing.assert_array_equal(v3, rasterize(site, moved, (9.0, 4.0), V2))
+    assert not np.array_equal(v3, rasterize(site, h, (9.0, 4.0), V2))
+
+
+def test_intake_takes_the_frame_from_the_anchor() -> None:
+    site = load_site_map(Path(REPO) / "maps" / "demo-pit.geojson")
+    rng = np.random.default_rng(3)
+    xs, ys = -350.0 + 8.0 * np.arange(6) * 0.5 + rng.normal(0, 1, 6), -5.0 + rng.normal(0, 1, 6)
+    hist = [{"t": 0.5 * i, "x": float(xs[i]), "y": float(ys[i]), "heading": 0.0, "speed": 8.0} for i in range(6)]
+    req = parse_request(json.dumps({"site_id": "demo-pit", "agents": [{"agent_id": "a", "history": hist}]}).encode())
+    kw = dict(max_history_states=100, max_gap_s=2.0, bounds_margin_m=50.0)
+    reported, dr = intake(req, site, V2, **kw), intake(req, site, V3, **kw)  # type: ignore[arg-type]
+    assert reported.poses[0, :2] == pytest.approx([xs[-1], ys[-1]])
+    assert dr.poses[0, :2] == pytest.approx(dead_reckoned_position(reported.histories[0]))
+    assert dr.poses[0, 2] == reported.poses[0, 2]
+
+
+def _noisy_tracks(sites: str, n: int = 200) -> dict[str, np.ndarray]:
+    parts = []
+    for i, s in enumerate(sites):
+        t = np.arange(n) * 0.1
+        rng = np.random.default_rng(i)
+        parts.append({
+            "site_id": np.array([s] * n), "track_id": np.full(n, i), "t": t,
+            "x": 8.0 * t - 150.0 + rng.normal(0, 0.05, n), "y": rng.normal(0, 0.05, n), "heading": np.zeros(n),
+            "speed": np.full(n, 8.0), "accel": np.zeros(n), "yaw_rate": np.zeros(n), "length": np.full(n, 9.0),
+            "width": np.full(n, 4.0), "vehicle_type": np.array(["pickup"] * n)})
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _dataset(root: Path, share: float) -> Path:
+    maps = root / "maps"
+    maps.mkdir(parents=True)
+    for s in "abc":
+        write_map(maps, map_doc([box(-200, -15, 200, 15)], site_id=s))
+    write_tracks(_noisy_tracks("abc"), root / "tracks.parquet")
+    from model_export.world.tracks_io import read_tracks
+
+    cols = read_tracks(root / "tracks.parquet")
+    build_samples(cols, maps, root / "samples", preset="cpu96v2", seed=5, progress=False,
+                  cfg=ExtractConfig(feeds=FeedMix(share=share), feed_seed=5))
+    (root / "manifest.json").write_text(json.dumps({"degraded_share": share, "tracks_file": "tracks.parquet",
+                                                    "samples": {"cpu96v2": "samples/cpu96v2"}}))
+    return root
+
+
+def test_samples_and_their_recut_share_the_windows_and_move_the_frame(tmp_path: Path) -> None:
+    data = _dataset(tmp_path / "d", share=0.5)
+    recut(data, "cpu96v3", progress=False)
+    assert json.loads((data / "manifest.json").read_text())["samples"] == {"cpu96v2": "samples/cpu96v2",
+                                                                          "cpu96v3": "samples/cpu96v3"}
+    moved = 0
+    for split in ("train", "val", "test"):
+        old, new = SampleSet.load(data / "samples" / "cpu96v2", split), SampleSet.load(data / "samples" / "cpu96v3", split)
+        assert new.spec == V3 and len(new) == len(old)
+        np.testing.assert_array_equal(new.arrays["history"], old.arrays["history"])  # as reported, for the baselines
+        for i in range(len(new)):
+            h = sample_history(new.arrays, i)
+            assert tuple(new.arrays["pose"][i]) == pytest.approx(anchored(h, "dead_reckoned").newest_pose, abs=1e-3)
+        # the future is the same ground truth, expressed in the anchored frame
+        np.testing.assert_allclose(site_to_agent_batch(new.arrays["future_site"], new.arrays["pose"]),
+                                   new.arrays["future"], atol=1e-3)
+        moved += int(np.sum(np.hypot(*(new.arrays["pose"] - old.arrays["pose"])[:, :2].T) > 0.05))
+    assert moved > 0  # degraded histories' anchors move by decimetres
+
+
+def test_recut_refuses_other_settings_and_mismatched_anchors(tmp_path: Path) -> None:
+    data = _dataset(tmp_path / "d", share=0.5)
+    m = json.loads((data / "manifest.json").read_text())
+    (data / "manifest.json").write_text(json.dumps({**m, "degraded_share": 0.0}))
+    with pytest.raises(ValueError, match="differs from samples/cpu96v2"):
+        recut(data, "cpu96v3", progress=False)
+    with pytest.raises(ValueError, match="is the source itself"):
+        recut(data, "cpu96v2", progress=False)
+    raw = extract_samples(_noisy_tracks("a"), ExtractConfig())
+    with pytest.raises(ValueError, match="cut with anchor 'newest' cannot be drawn with preset 'cpu96v3'"):
+        render_split(raw, {}, V3, tmp_path / "r.u8", progress=False)
