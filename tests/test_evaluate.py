@@ -108,6 +108,12 @@ def test_feed_classes_share_windows_and_degrade(tdata: Path) -> None:
         np.testing.assert_allclose(sets[k].arrays["pose"][:, :2], sets["clean_2hz"].arrays["pose"][:, :2], atol=1e-6)
     off = np.hypot(*(sets["fleet"].arrays["pose"][:, :2] - sets["clean_2hz"].arrays["pose"][:, :2]).T)
     assert 0.5 < np.median(off) < 2.0
+    # the dead-reckoned anchor (cpu96v3) averages the fleet feed's fixes: its origin lies closer to the truth
+    v3 = feed_class_sets(cols, sites, ["tee"], get_preset("cpu96v3"), classes=["clean_2hz", "fleet"],
+                         workdir=tdata / "feeds3")
+    truth = v3["clean_2hz"].arrays["history"][:, -1, 1:3]
+    off3 = np.hypot(*(v3["fleet"].arrays["pose"][:, :2] - truth).T)
+    assert np.median(off3) < 0.8 * np.median(off)
 
 
 def test_evaluate_writes_every_section(tdata: Path, tmp_path: Path) -> None:
@@ -135,6 +141,7 @@ def test_evaluate_writes_every_section(tdata: Path, tmp_path: Path) -> None:
     assert anchor["1hz"]["reported_m"] == pytest.approx(0.0, abs=1e-6)
     assert 0.6 < anchor["fleet"]["reported_m"] < 2.0
     assert anchor["fleet"]["filtered_m"] < anchor["fleet"]["reported_m"]
+    assert anchor["fleet"]["anchor_m"] == pytest.approx(anchor["fleet"]["reported_m"], abs=1e-3)  # cpu96v2: as reported
     floor = res["feeds_test"]["fleet_floor_over_clean"]["mtp_m5"]
     assert floor == pytest.approx(anchor["fleet"]["filtered_m"] / res["feeds_test"]["methods"]["mtp_m5"]["clean_2hz"]["minADE"])
     assert res["checks"]["test: fleet feed position floor / clean 2 Hz"]["value"] == floor

@@ -116,12 +116,14 @@ def _feeds_table(fc: dict[str, Any]) -> list[str]:
         lines.append(f"| {m} | " + " | ".join(f"{d[c]['minADE']:.3f} ({d[c]['over_clean']:.2f}×)" for c in cls) + " |")
     anchor = fc.get("anchor")
     if anchor:
-        lines.append("| newest position off the truth, m: as reported / EKF-filtered | "
-                     + " | ".join(f"{anchor[c]['reported_m']:.3f} / {anchor[c]['filtered_m']:.3f}" for c in cls) + " |")
-        lines += ["", "Every mode starts from the newest position and the future is scored where the vehicle really "
-                  "goes, so a predictor that knew each future movement exactly, relative to the vehicle, would still "
-                  "score about the EKF-filtered figure of minADE: the floor a noisy feed sets "
-                  "(`model_export.evaluation.evaluate.anchor_errors`)."]
+        lines.append("| newest position off the truth, m: as reported / the raster's anchor / EKF-filtered | "
+                     + " | ".join(f"{anchor[c]['reported_m']:.3f} / {anchor[c].get('anchor_m', float('nan')):.3f} / "
+                                  f"{anchor[c]['filtered_m']:.3f}" for c in cls) + " |")
+        lines += ["", "Every mode starts from the agent frame's origin (the raster spec's anchor: the newest position as "
+                  "reported, or dead-reckoned from the whole history) and the future is scored where the vehicle "
+                  "really goes, so a predictor that knew each future movement exactly, relative to the vehicle, would "
+                  "still score about the error of the origin it starts from; the EKF-filtered figure is the floor a "
+                  "noisy feed sets (`model_export.evaluation.evaluate.anchor_errors`)."]
         for m, floor in fc.get("fleet_floor_over_clean", {}).items():
             lines.append(f"For {m}, that floor alone is {floor:.2f}× its clean 2 Hz minADE on the fleet feed.")
     return lines

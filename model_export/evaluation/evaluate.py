@@ -400,22 +400,27 @@ def feed_classes(cols: dict[str, npt.NDArray[Any]] | None, ds: SampleSet, sites:
 
 
 def anchor_errors(sets: dict[str, SampleSet]) -> dict[str, dict[str, float]]:
-    """Per input-quality class: how far the newest position a prediction is drawn from lies from where the vehicle
-    really is (the clean 2 Hz class's logged position, same windows), mean metres: as reported (``reported_m``) and
-    after the EKF has filtered the whole history (``filtered_m``). Every mode starts from that point and the future is
-    scored where the vehicle really goes, so a predictor that knew each future movement exactly, relative to the
-    vehicle, would still score about ``filtered_m`` of minADE: the floor a noisy feed sets."""
+    """Per input-quality class: how far from where the vehicle really is (the clean 2 Hz class's logged newest
+    position, same windows) the newest position lies, mean metres: as reported (``reported_m``), as the agent frame's
+    origin (``anchor_m``: the sample's ``pose``, the raster spec's anchor) and after the EKF has filtered the whole
+    history (``filtered_m``). Every mode starts from the origin and the future is scored where the vehicle really goes,
+    so a predictor that knew each future movement exactly, relative to the vehicle, would still score about
+    ``anchor_m`` of minADE, and about ``filtered_m`` with the EKF's origin: the floor a noisy feed sets."""
     from model_export.evaluation.baselines import ekf_filter
 
     if "clean_2hz" not in sets:
         return {}
-    truth = sets["clean_2hz"].arrays["pose"][:, :2].astype(np.float64)
+    truth = sets["clean_2hz"].arrays["history"][:, -1, 1:3].astype(np.float64)  # the newest row, as logged
     out: dict[str, dict[str, float]] = {}
+
+    def off(xy: npt.NDArray[np.float64]) -> float:
+        return float(np.hypot(*(xy - truth).T).mean()) if len(truth) else float("nan")
+
     for name, fs in sets.items():
-        reported = fs.arrays["pose"][:, :2].astype(np.float64)
         state, _, _ = ekf_filter(fs.arrays["history"].astype(np.float64))
-        out[name] = {"reported_m": float(np.hypot(*(reported - truth).T).mean()) if len(truth) else float("nan"),
-                     "filtered_m": float(np.hypot(*(state[:, :2] - truth).T).mean()) if len(truth) else float("nan")}
+        out[name] = {"reported_m": off(fs.arrays["history"][:, -1, 1:3].astype(np.float64)),
+                     "anchor_m": off(fs.arrays["pose"][:, :2].astype(np.float64)),
+                     "filtered_m": off(state[:, :2])}
     return out
 
 
