@@ -8,7 +8,8 @@ model: ``python -m model_export.evaluation.evaluate --split val``.
         --out runs/v2/m5mix/best.pt
 
 Every checkpoint must have the same network (``model_config``), raster (``raster_spec``) and parameter names and
-shapes. Floating-point parameters and buffers (batch-norm statistics included) are averaged in float64 with the
+shapes; the one exception is a raster preset that draws the same pixels around another anchor (a fine-tune that
+re-centred the model, ``RasterSpec.anchor``): the average takes the last checkpoint's. Floating-point parameters and buffers (batch-norm statistics included) are averaged in float64 with the
 weights (which must be positive; they are normalised to sum to 1) and cast back; integer buffers (batch-norm's
 step counters) are taken from the last checkpoint. The output is a copy of the last checkpoint with the averaged
 ``model_state``, without the optimizer state (a soup is a model, not a run to resume), and with ``averaged_from``
@@ -38,6 +39,23 @@ def parse_part(text: str) -> tuple[Path, float]:
     return Path(path), w
 
 
+def _recentring(c: dict[str, Any], last: dict[str, Any]) -> bool:
+    """Whether ``c`` differs from ``last`` only by a raster preset that draws the same pixels around another anchor
+    (:func:`model_export.training.train.recentred`): the average is served the last one's way."""
+    from model_export.training.train import recentred
+    from service.raster import RasterSpec
+
+    mc, ml = dict(c.get("model_config") or {}), dict(last.get("model_config") or {})
+    if not mc or not ml or mc.pop("raster_preset", None) == ml.get("raster_preset") or mc != {
+            k: v for k, v in ml.items() if k != "raster_preset"}:
+        return False
+    try:
+        spec = RasterSpec.model_validate(last.get("raster_spec"))
+    except ValueError:
+        return False
+    return recentred(c["model_config"].get("raster_preset"), spec)
+
+
 def average(checkpoints: Sequence[dict[str, Any]], weights: Sequence[float]) -> dict[str, Any]:
     """The weighted average of ``checkpoints`` (module docstring); ``weights`` are normalised."""
     import torch
@@ -48,6 +66,8 @@ def average(checkpoints: Sequence[dict[str, Any]], weights: Sequence[float]) -> 
         raise ValueError(f"weights must be > 0, got {list(weights)}")
     last = checkpoints[-1]
     for i, c in enumerate(checkpoints[:-1]):
+        if _recentring(c, last):
+            continue
         for key in ("model_config", "raster_spec"):
             if c.get(key) != last.get(key):
                 raise ValueError(f"checkpoint {i} has another {key} than the last one: {c.get(key)} != {last.get(key)}")
