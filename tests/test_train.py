@@ -237,3 +237,30 @@ def test_average_of_two_runs_is_their_weighted_mean(data: Path, tmp_path: Path,
     assert average_main([f"{tmp_path / 'a' / 'best.pt'}:1", f"{tmp_path / 'c' / 'best.pt'}:1", "--out", str(out)]) == 2
     assert "model_config" in capsys.readouterr().err
     assert average_main([f"{tmp_path / 'a' / 'best.pt'}:0", f"{tmp_path / 'b' / 'best.pt'}:1", "--out", str(out)]) == 2
+
+
+def test_average_across_an_anchor_recentring(data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A fine-tune that re-centred a model (same drawing, another ``RasterSpec.anchor``) averages with its start; the
+    soup is served the last checkpoint's way. Another drawing is refused."""
+    from model_export.training.average import main as average_main
+    from service.raster import get_preset
+
+    train(small_cfg(data, tmp_path / "a", seed=1))
+    train(small_cfg(data, tmp_path / "b", seed=2))
+
+    def as_preset(run: str, preset: str) -> Path:
+        ck = torch.load(tmp_path / run / "best.pt", weights_only=False)
+        ck["model_config"]["raster_preset"] = preset
+        ck["raster_spec"] = get_preset(preset).model_dump(mode="json")
+        path = tmp_path / f"{run}-{preset}.pt"
+        torch.save(ck, path)
+        return path
+
+    out = tmp_path / "soup.pt"
+    v2, v3 = as_preset("a", "cpu96v2"), as_preset("b", "cpu96v3")
+    assert average_main([f"{v2}:1", f"{v3}:1", "--out", str(out)]) == 0
+    _, cfg, extra = load_checkpoint(out)
+    assert cfg.raster_preset == "cpu96v3" and extra["raster_spec"]["anchor"] == "dead_reckoned"
+    capsys.readouterr()
+    assert average_main([f"{as_preset('a', 'cpu96')}:1", f"{v3}:1", "--out", str(out)]) == 2  # hard pixels: no
+    assert "model_config" in capsys.readouterr().err
