@@ -246,15 +246,20 @@ def dead_reckoned_position(h: ResampledHistory) -> tuple[float, float]:
     mean over the states. With independent position noise of σ per state the estimate's noise is about σ/√n; a clean
     history gives back its newest position to within the trapezoid's error (millimetres at the model's 0.5 s grid)."""
     n = len(h)
-    if n == 1:
-        return float(h.x[0]), float(h.y[0])
-    vx, vy = h.speed * np.cos(h.heading), h.speed * np.sin(h.heading)
-    dt = np.diff(h.t)
-    # carried[i] = displacement from state i to the newest state = sum of the trapezoid steps i … n−2
-    carried_x = np.cumsum((0.5 * (vx[:-1] + vx[1:]) * dt)[::-1])[::-1]
-    carried_y = np.cumsum((0.5 * (vy[:-1] + vy[1:]) * dt)[::-1])[::-1]
-    return (float((np.sum(h.x[:-1] + carried_x) + h.x[-1]) / n),
-            float((np.sum(h.y[:-1] + carried_y) + h.y[-1]) / n))
+    t, x, y = h.t.tolist(), h.x.tolist(), h.y.tolist()
+    vx = [v * math.cos(a) for v, a in zip(h.speed.tolist(), h.heading.tolist())]
+    vy = [v * math.sin(a) for v, a in zip(h.speed.tolist(), h.heading.tolist())]
+    # newest first: carried = displacement from state i to the newest state (plain floats: n ≤ a few dozen, and
+    # a request's agents pass here one by one, where numpy's per-call cost would be most of the work)
+    sum_x, sum_y = x[-1], y[-1]
+    carried_x = carried_y = 0.0
+    for i in range(n - 2, -1, -1):
+        dt = t[i + 1] - t[i]
+        carried_x += 0.5 * (vx[i] + vx[i + 1]) * dt
+        carried_y += 0.5 * (vy[i] + vy[i + 1]) * dt
+        sum_x += x[i] + carried_x
+        sum_y += y[i] + carried_y
+    return sum_x / n, sum_y / n
 
 
 def anchored(h: ResampledHistory, anchor: str) -> ResampledHistory:
