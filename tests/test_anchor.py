@@ -174,3 +174,18 @@ def test_recut_refuses_other_settings_and_mismatched_anchors(tmp_path: Path) -> 
     raw = extract_samples(_noisy_tracks("a"), ExtractConfig())
     with pytest.raises(ValueError, match="cut with anchor 'newest' cannot be drawn with preset 'cpu96v3'"):
         render_split(raw, {}, V3, tmp_path / "r.u8", progress=False)
+
+
+def test_baseline_figures_do_not_depend_on_the_anchor(tmp_path: Path) -> None:
+    """The predictability figures (issue 12's calibration) score the physics baselines in each sample's own frame:
+    cut for the dead-reckoned anchor, the same windows give the same figures."""
+    from model_export.world.predictability import figures
+
+    data = _dataset(tmp_path / "d", share=0.5)
+    recut(data, "cpu96v3", progress=False)
+    old, new = (SampleSet.load(data / "samples" / p, "train").arrays for p in ("cpu96v2", "cpu96v3"))
+    assert np.abs(new["pose"][:, :2] - old["pose"][:, :2]).max() > 0.05
+    near = np.ones(len(old["t"]), dtype=bool)
+    a, b = figures(old, near), figures(new, near)
+    for key in ("ekf_ade_m", "ekf_fde_m", "cv_ade_m"):
+        assert b[key] == pytest.approx(a[key], abs=1e-4), key

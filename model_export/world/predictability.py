@@ -62,9 +62,12 @@ def figures(arrays: dict[str, np.ndarray], near_junction: np.ndarray) -> dict[st
     full = arrays["history_len"] >= hist.shape[1]
     hist, gt, near = hist[full], gt[full], np.asarray(near_junction)[full]
     vehicle = arrays["vehicle"][full]
-    ekf = ekf_ctra(hist)
-    cv = constant_velocity(hist)
-    tr = constant_turn_rate(hist)
+    # the baselines answer in the samples' agent frame: its origin is ``pose`` (the raster spec's anchor), which
+    # for a dead-reckoned anchor is not the newest reported row
+    pose = np.asarray(arrays["pose"], dtype=np.float64)[full] if "pose" in arrays else None
+    ekf = ekf_ctra(hist, pose)
+    cv = constant_velocity(hist, pose)
+    tr = constant_turn_rate(hist, pose)
     pick = (vehicle == VEHICLE_TYPES.index("pickup")) & near & (hist[:, -1, 4] > 0.5)
 
     def on(keep: np.ndarray) -> dict[str, Any]:
