@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -26,7 +27,8 @@ MAX_SPEED_MPS = 60.0
 DEFAULT_MAX_GAP_S = 2.0
 FIELDS = ("t", "x", "y", "heading", "speed", "accel", "yaw_rate")
 #: Where the agent frame is centred: the newest reported position, or the dead-reckoned mean (:func:`anchored`).
-ANCHORS = ("newest", "dead_reckoned")
+Anchor = Literal["newest", "dead_reckoned"]
+ANCHORS: tuple[str, ...] = get_args(Anchor)
 
 
 class HistoryError(ValueError):
@@ -247,8 +249,9 @@ def dead_reckoned_position(h: ResampledHistory) -> tuple[float, float]:
     history gives back its newest position to within the trapezoid's error (millimetres at the model's 0.5 s grid)."""
     n = len(h)
     t, x, y = h.t.tolist(), h.x.tolist(), h.y.tolist()
-    vx = [v * math.cos(a) for v, a in zip(h.speed.tolist(), h.heading.tolist())]
-    vy = [v * math.sin(a) for v, a in zip(h.speed.tolist(), h.heading.tolist())]
+    polar = list(zip(h.speed.tolist(), h.heading.tolist()))
+    vx = [v * math.cos(a) for v, a in polar]
+    vy = [v * math.sin(a) for v, a in polar]
     # newest first: carried = displacement from state i to the newest state (plain floats: n ≤ a few dozen, and
     # a request's agents pass here one by one, where numpy's per-call cost would be most of the work)
     sum_x, sum_y = x[-1], y[-1]

@@ -33,14 +33,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from service.history import anchored
+from service.history import Anchor, anchored
 
 if TYPE_CHECKING:
     from service.history import ResampledHistory
@@ -63,7 +63,7 @@ class RasterSpec(BaseModel):
     fade_delta: float = Field(ge=0.0, le=1.0, description="Brightness drop per step back (paper δ = 0.1).")
     version: int = Field(default=1, ge=1, le=2,
                          description="Drawing: 1 = hard pixels (thresholded), 2 = sub-pixel fractional coverage.")
-    anchor: Literal["newest", "dead_reckoned"] = Field(
+    anchor: Anchor = Field(
         default="newest",
         description="The agent frame's origin (raster centre, start of every mode): 'newest' = the newest reported "
                     "position; 'dead_reckoned' = every history position carried forward to the newest time by the "
@@ -100,8 +100,7 @@ class RasterSpec(BaseModel):
         return np.stack([(v0 - q[..., 1]) * self.pixel_size_m, (u0 - q[..., 0]) * self.pixel_size_m], axis=-1)
 
 
-def _preset(name: str, size_px: int, pixel_size_m: float, version: int = 1,
-            anchor: Literal["newest", "dead_reckoned"] = "newest") -> RasterSpec:
+def _preset(name: str, size_px: int, pixel_size_m: float, version: int = 1, anchor: Anchor = "newest") -> RasterSpec:
     return RasterSpec(
         name=name,
         version=version,

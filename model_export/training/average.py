@@ -45,15 +45,18 @@ def _recentring(c: dict[str, Any], last: dict[str, Any]) -> bool:
     from model_export.training.train import recentred
     from service.raster import RasterSpec
 
-    mc, ml = dict(c.get("model_config") or {}), dict(last.get("model_config") or {})
-    if not mc or not ml or mc.pop("raster_preset", None) == ml.get("raster_preset") or mc != {
-            k: v for k, v in ml.items() if k != "raster_preset"}:
+    mc, ml = c.get("model_config") or {}, last.get("model_config") or {}
+
+    def rest(cfg: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in cfg.items() if k != "raster_preset"}
+
+    if not mc or mc.get("raster_preset") == ml.get("raster_preset") or rest(mc) != rest(ml):
         return False
     try:
         spec = RasterSpec.model_validate(last.get("raster_spec"))
     except ValueError:
         return False
-    return recentred(c["model_config"].get("raster_preset"), spec)
+    return recentred(mc.get("raster_preset"), spec)
 
 
 def average(checkpoints: Sequence[dict[str, Any]], weights: Sequence[float]) -> dict[str, Any]:
