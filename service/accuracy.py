@@ -26,6 +26,7 @@ reports beside the model's offline figures from its metadata; their ratio is ``m
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import OrderedDict, deque
@@ -179,35 +180,54 @@ def _no_figures() -> dict[str, float | None]:
 
 
 class _Window:
-    """The last ``size`` scored predictions of one (site, model, file)."""
+    """The last ``size`` scored predictions of one (site, model, file), with running sums: adding one and reading the
+    mean minADE are O(1) whatever the size (the drift gauge is set on every scored prediction)."""
+
+    #: Recompute the running sums from the rows after this many adds (keeps float drift in them negligible).
+    RESUM_EVERY = 10_000
 
     def __init__(self, size: int) -> None:
         self.rows: deque[tuple[float, float, float, float]] = deque(maxlen=size)  # minADE, top1ADE, minFDE, miss
         self.scored = 0
+        self._sums = [0.0, 0.0, 0.0, 0.0]  # over the finite values of each column
+        self._counts = [0, 0, 0, 0]
 
     def add(self, s: Score) -> None:
         self.scored += 1
         nan = float("nan")
-        self.rows.append((s.min_ade_m, s.top1_ade_m, nan if s.min_fde_m is None else s.min_fde_m,
-                          nan if s.miss is None else float(s.miss)))
+        row = (s.min_ade_m, s.top1_ade_m, nan if s.min_fde_m is None else s.min_fde_m,
+               nan if s.miss is None else float(s.miss))
+        if len(self.rows) == self.rows.maxlen:
+            self._account(self.rows[0], -1)
+        self.rows.append(row)
+        self._account(row, 1)
+        if self.scored % self.RESUM_EVERY == 0:
+            self._sums, self._counts = [0.0, 0.0, 0.0, 0.0], [0, 0, 0, 0]
+            for r in self.rows:
+                self._account(r, 1)
+
+    def _account(self, row: tuple[float, float, float, float], sign: int) -> None:
+        for k, v in enumerate(row):
+            if math.isfinite(v):
+                self._sums[k] += sign * v
+                self._counts[k] += sign
+
+    def mean(self, column: int) -> float | None:
+        """Mean of the finite values of ``column`` (0 minADE, 1 top-1 ADE, 2 minFDE, 3 miss) over the window."""
+        n = self._counts[column]
+        return self._sums[column] / n if n else None
 
     def figures(self) -> dict[str, float | None]:
         if not self.rows:
             return _no_figures()
-        a = np.array(self.rows)
-
-        def mean(col: npt.NDArray[np.float64]) -> float | None:
-            col = col[np.isfinite(col)]
-            return float(col.mean()) if len(col) else None
-
-        return {"minADE_m": mean(a[:, 0]), "minFDE_m": mean(a[:, 2]), "miss_rate": mean(a[:, 3]),
-                "top1_ADE_m": mean(a[:, 1])}
+        return {"minADE_m": self.mean(0), "minFDE_m": self.mean(2), "miss_rate": self.mean(3),
+                "top1_ADE_m": self.mean(1)}
 
 
 def _drift(w: _Window, offline: dict[str, float | None]) -> float | None:
     """Live minADE over offline minADE, once the window holds MIN_SCORED_FOR_DRIFT predictions."""
     off = offline.get("minADE_m")
-    live = w.figures()["minADE_m"] if len(w.rows) >= MIN_SCORED_FOR_DRIFT else None
+    live = w.mean(0) if len(w.rows) >= MIN_SCORED_FOR_DRIFT else None
     return live / off if off and live is not None else None
 
 
@@ -222,6 +242,31 @@ def offline_figures(evaluation: dict[str, Any], modes: int) -> dict[str, float |
     return _no_figures()
 
 
+class _Series:
+    """The live-accuracy metric series of one (site, vehicle type, model), looked up once and kept (a label lookup
+    costs more than the update). None of these series is ever removed, so a kept one stays the exported one."""
+
+    def __init__(self, metrics: ServiceMetrics, site_id: str, vehicle_type: str, model: str) -> None:
+        self._metrics = metrics
+        self._labels = {"site": site_id, "vehicle_type": vehicle_type, "model": model}
+        self.scored = metrics.live_scored.child(**self._labels)
+        self.ade_best = metrics.live_ade.child(mode="best", **self._labels)
+        self.ade_top = metrics.live_ade.child(mode="top", **self._labels)
+        self.misses = metrics.live_misses.child(**self._labels)
+        self.offroad = metrics.live_offroad.child(**self._labels)
+        self._displacement: dict[float, tuple[Any, Any]] = {}
+
+    def displacement(self, horizon_s: float) -> tuple[Any, Any]:
+        """(top-mode, best-mode) displacement series at a labelled horizon."""
+        pair = self._displacement.get(horizon_s)
+        if pair is None:
+            hl = f"{horizon_s:g}"
+            d = self._metrics.live_displacement
+            pair = self._displacement[horizon_s] = (d.child(horizon_s=hl, mode="top", **self._labels),
+                                                    d.child(horizon_s=hl, mode="best", **self._labels))
+        return pair
+
+
 class AccuracyTracker:
     """Keeps recent predictions per (site, agent_id) and scores them off the response path (module docstring)."""
 
@@ -233,6 +278,7 @@ class AccuracyTracker:
         self._agents: OrderedDict[tuple[str, str], _Agent] = OrderedDict()  # least recently seen first
         self._bytes = 0
         self._windows: dict[tuple[str, str, str], _Window] = {}
+        self._series_cache: dict[tuple[str, str, str], _Series] = {}  # the tracker's thread only
         self._lock = threading.Lock()  # guards _windows and the figures read by snapshot()
         self._last_sweep = 0.0
         self._worker: BackgroundWorker[Job] = BackgroundWorker(
@@ -358,20 +404,27 @@ class AccuracyTracker:
                     self._record(agent.site.site_id, s)
         self._trim_track(agent)
 
+    def _series(self, site_id: str, vehicle_type: str, model: str) -> _Series:
+        key = (site_id, vehicle_type, model)
+        ser = self._series_cache.get(key)
+        if ser is None:
+            ser = self._series_cache[key] = _Series(self.metrics, site_id, vehicle_type, model)
+        return ser
+
     def _record(self, site_id: str, s: Score) -> None:
         m = self.metrics
-        labels = {"site": site_id, "vehicle_type": s.vehicle_type, "model": s.model}
-        m.live_scored.inc(1.0, **labels)
-        m.live_ade.observe(s.min_ade_m, mode="best", **labels)
-        m.live_ade.observe(s.top1_ade_m, mode="top", **labels)
+        ser = self._series(site_id, s.vehicle_type, s.model)
+        ser.scored.inc(1.0)
+        ser.ade_best.observe(s.min_ade_m)
+        ser.ade_top.observe(s.top1_ade_m)
         for h, (top, best) in s.horizon_errors.items():
-            hl = f"{h:g}"
-            m.live_displacement.observe(top, horizon_s=hl, mode="top", **labels)
-            m.live_displacement.observe(best, horizon_s=hl, mode="best", **labels)
+            top_child, best_child = ser.displacement(h)
+            top_child.observe(top)
+            best_child.observe(best)
         if s.miss:
-            m.live_misses.inc(1.0, **labels)
+            ser.misses.inc(1.0)
         if not s.on_drivable:
-            m.live_offroad.inc(1.0, **labels)
+            ser.offroad.inc(1.0)
         with self._lock:
             if s.sha256 not in self.offline:
                 return  # a model no longer serving (predictions made before a swap): counted, not windowed

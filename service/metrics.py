@@ -19,6 +19,7 @@ so that call sites record in one call instead of ``.labels(...).inc()``; a missi
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Sequence
+from typing import Any
 
 import prometheus_client as prom
 from prometheus_client.metrics_core import Metric
@@ -59,6 +60,10 @@ class Counter:
     def inc(self, amount: float = 1.0, **labels: str) -> None:
         (self._metric.labels(**labels) if labels else self._metric).inc(amount)
 
+    def child(self, **labels: str) -> Any:
+        """The series of ``labels``, to keep and update without the label lookup (hot paths)."""
+        return self._metric.labels(**labels)
+
 
 class Gauge:
     def __init__(self, registry: prom.CollectorRegistry, name: str, help_text: str,
@@ -91,6 +96,10 @@ class Histogram:
 
     def observe(self, value: float, **labels: str) -> None:
         (self._metric.labels(**labels) if labels else self._metric).observe(value)
+
+    def child(self, **labels: str) -> Any:
+        """The series of ``labels``, to keep and update without the label lookup (hot paths)."""
+        return self._metric.labels(**labels)
 
 
 class ServiceMetrics:

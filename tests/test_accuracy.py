@@ -23,7 +23,16 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 from service_helpers import REPO, AppClient, body, demo_maps_dir, road_agent, write_fixture_model
 
-from service.accuracy import AccuracyConfig, AccuracyTracker, Job, PredictionBatch, _Pending, score_prediction
+from service.accuracy import (
+    AccuracyConfig,
+    AccuracyTracker,
+    Job,
+    PredictionBatch,
+    Score,
+    _Pending,
+    _Window,
+    score_prediction,
+)
 from service.maps import load_maps_dir
 from service.metrics import ServiceMetrics
 
@@ -184,6 +193,41 @@ def test_tracker_scores_once_the_final_time_is_seen() -> None:
     assert entry["live"]["top1_ADE_m"] == pytest.approx(0.5)
     assert entry["live"]["miss_rate"] == 0.0
     assert doc["buffer"]["agents"] == 1
+
+
+def test_window_running_means_match_the_rows_through_eviction_and_resum() -> None:
+    """The rolling figures are running sums (O(1) per scored prediction); they must equal the means over the rows
+    the window holds, through evictions, missing final errors and the periodic re-summing."""
+    rng = np.random.default_rng(3)
+    w = _Window(50)
+    w.RESUM_EVERY = 137  # type: ignore[misc]  # re-sum inside the test's range
+    for k in range(400):
+        fde = None if rng.random() < 0.3 else float(rng.uniform(0, 5))
+        w.add(Score(model="m", sha256="s", vehicle_type="pickup", observed_steps=12, min_ade_m=float(rng.uniform(0, 3)),
+                    top1_ade_m=float(rng.uniform(0, 4)), min_fde_m=fde, miss=None if fde is None else fde > 2.0,
+                    on_drivable=True, horizon_errors={}))
+        rows = np.array(w.rows)
+        want = [float(np.nanmean(rows[:, c])) if np.isfinite(rows[:, c]).any() else None for c in range(4)]
+        got = w.figures()
+        assert len(w.rows) == min(k + 1, 50)
+        for name, c in (("minADE_m", 0), ("top1_ADE_m", 1), ("minFDE_m", 2), ("miss_rate", 3)):
+            assert (got[name] is None) == (want[c] is None)
+            if want[c] is not None:
+                assert got[name] == pytest.approx(want[c], rel=1e-9, abs=1e-12), (k, name)
+
+
+def test_live_metric_series_are_the_exported_ones() -> None:
+    """Scores recorded through the kept series (no label lookup per update) land in the exported metrics."""
+    tracker, metrics = _tracker(min_interval_s=0.0, per_agent=16)
+    site = _site()
+    for k in range(20):
+        tracker.process(_job(site, ["a", "b"], 1000.0 + 0.5 * k))
+    families = {f.name: f for f in text_string_to_metric_families(metrics.render())}
+    scored = [s for s in families["mmp_live_scored_predictions"].samples if s.name.endswith("_total")]
+    assert sum(s.value for s in scored) == 2 * (20 - 12)
+    counts = [s for s in families["mmp_live_displacement_meters"].samples if s.name.endswith("_count")]
+    assert {s.labels["horizon_s"] for s in counts} == {"2", "4", "6"}
+    assert all(s.value == 2 * (20 - 12) for s in counts)
 
 
 def test_min_interval_and_per_agent_limit() -> None:
