@@ -6,7 +6,7 @@
    32-agent answer of the shipped model's shape (5 modes x 12 steps).
 2. What the tracker's thread pays per job (off the response path, but sharing the interpreter): ``process`` for the
    same answers, agents polled every 0.5 s so every job merges observations, keeps a prediction every 2 s and scores
-   one that is due.
+   one that is due (every 4th job: the p50 is a job without scoring, the mean counts both).
 3. Memory per agent held (tracemalloc).
 The end-to-end check is ``bench/bench_service.py`` run with and without ``--server-env MMP_ACCURACY_ENABLED=false``.
 """
@@ -61,9 +61,11 @@ def main() -> int:
             tracker.process(j)
             t_process.append(time.perf_counter() - t0)
         scored = tracker.snapshot({"active": "sha"}, [site.site_id])["sites"][0]["scored_predictions"]
+        mean_us = statistics.fmean(t_process) * 1e6  # every 4th job also scores a due prediction: the mean counts it
         print(f"{n:2d}-agent answers: request path (submit) p50 {statistics.median(t_submit) * 1e6:6.1f} us; "
               f"tracker thread (process) p50 {statistics.median(t_process) * 1e6:7.1f} us "
-              f"({statistics.median(t_process) * 1e6 / n:5.1f} us per agent); {scored} predictions scored")
+              f"({statistics.median(t_process) * 1e6 / n:5.1f} us per agent), mean {mean_us:7.1f} us "
+              f"({mean_us / n:5.1f} us per agent); {scored} predictions scored")
     tracker = AccuracyTracker(AccuracyConfig(), ServiceMetrics(), start=False)
     tracemalloc.start()
     base = tracemalloc.get_traced_memory()[0]
