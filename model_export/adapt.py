@@ -15,7 +15,7 @@
    cut or is dropped. Never a random split: overlapping windows of one vehicle would leak into the held-out part.
 3. **Fine-tuning** from the base checkpoint (``models/default.pt``, beside the shipped ONNX file): its weights,
    normalisation and config are kept (:class:`model_export.training.train.TrainConfig` ``init_from``), peak
-   learning rate 1e-3 (a third of the from-scratch rate), warm-up + cosine, the best validation epoch kept, then
+   learning rate 3e-4 (a tenth of the from-scratch rate), warm-up + cosine, the best validation epoch kept, then
    the temperature refitted on validation (:mod:`model_export.training.calibrate`).
 4. **Report.** Base vs adapted vs the physics baselines (EKF = CTRA, constant velocity, CTRV) on the held-out
    part, with the figures of ``python -m model_export.evaluation.evaluate`` (:func:`~model_export.evaluation.evaluate.evaluate_set`):
@@ -86,8 +86,8 @@ from service.raster import get_preset
 VERSION = "1"
 #: Shares of each vehicle-day's time span: train before the first cut, validation between, held out after.
 CUTS = (0.7, 0.8)
-#: Fine-tuning defaults (measured in reports/adapt.md): a third of the from-scratch peak rate.
-DEFAULT_LR = 1e-3
+#: Fine-tuning defaults (measured in reports/adapt.md § Learning rate): a tenth of the from-scratch peak rate.
+DEFAULT_LR = 3e-4
 DEFAULT_EPOCHS = 4
 DEFAULT_BUDGET_MIN = 25.0
 #: Simulated track ids start here, so they never meet a log's (factorised) track ids on the same site.
