@@ -218,8 +218,7 @@ class _Window:
         return self._sums[column] / n if n else None
 
     def figures(self) -> dict[str, float | None]:
-        if not self.rows:
-            return _no_figures()
+        """The rolling figures (:data:`FIGURES`' keys); None where the window holds no value (an empty window: all)."""
         return {"minADE_m": self.mean(0), "minFDE_m": self.mean(2), "miss_rate": self.mean(3),
                 "top1_ADE_m": self.mean(1)}
 
