@@ -310,40 +310,73 @@ def _overlap_1d(centre: npt.NDArray[np.float32], half: npt.NDArray[np.float32]) 
 
 
 def _draw_history_subpixel(image: npt.NDArray[np.uint8], boxes: list[Box], spec: RasterSpec) -> None:
-    """All boxes at once over the patch they cover: α (n, h, w) by the closed form, then the over-compositing
-    oldest → newest in product form: colour = Σᵢ αᵢ·cᵢ·Πⱼ₍ⱼ>ᵢ₎(1 − αⱼ) + below·Πⱼ(1 − αⱼ)."""
+    """One agent's boxes: :func:`_draw_histories_subpixel` with a batch of one."""
+    _draw_histories_subpixel(image[None], [boxes], spec)
+
+
+#: Agents drawn together by :func:`_draw_histories_subpixel` (bounds its temporaries: a few MB at 32).
+BOX_CHUNK_AGENTS = 32
+
+
+def _draw_histories_subpixel(images: npt.NDArray[np.uint8], boxes: Sequence[list[Box]], spec: RasterSpec) -> None:
+    """Every agent's boxes at once over the patch they all cover (agent-centred, so the patches nearly coincide):
+    α (B, n, h, w) by the closed form, then the over-compositing oldest → newest in product form:
+    colour = Σᵢ αᵢ·cᵢ·Πⱼ₍ⱼ>ᵢ₎(1 − αⱼ) + below·Πⱼ(1 − αⱼ).
+
+    An agent with fewer than n boxes is padded at the old end with empty ones (α = 0, so factors of exactly 1 and
+    terms of exactly 0): each image comes out bit for bit as if drawn alone. One pass over B agents costs about
+    what one agent did, the numpy calls being the cost at this size.
+    """
+    for lo in range(0, len(boxes), BOX_CHUNK_AGENTS):
+        _draw_chunk_subpixel(images[lo:lo + BOX_CHUNK_AGENTS], boxes[lo:lo + BOX_CHUNK_AGENTS], spec)
+
+
+def _draw_chunk_subpixel(images: npt.NDArray[np.uint8], boxes: Sequence[list[Box]], spec: RasterSpec) -> None:
     size = spec.size_px
-    n = len(boxes)
+    n = max((len(bx) for bx in boxes), default=0)
     if n == 0:
         return
-    b = np.array(boxes, dtype=np.float32)  # (n, 6): uc, vc, cos, sin, half length, half width (px)
-    reach = np.abs(b[:, 4]) + np.abs(b[:, 5]) + 1.5  # the box's footprint radius with the filter's reach
-    c0 = max(0, int(math.floor(float((b[:, 0] - reach).min()))))
-    r0 = max(0, int(math.floor(float((b[:, 1] - reach).min()))))
-    c1 = min(size, int(math.ceil(float((b[:, 0] + reach).max()))))
-    r1 = min(size, int(math.ceil(float((b[:, 1] + reach).max()))))
+    b = np.zeros((len(boxes), n, 6), dtype=np.float32)  # (B, n, 6): uc, vc, cos, sin, half length, half width (px)
+    drawn = []
+    for k, bx in enumerate(boxes):
+        if bx:
+            b[k, n - len(bx):] = bx
+            b[k, :n - len(bx), :2] = bx[0][:2]  # empty boxes where the oldest is: they widen no patch
+            drawn.append(k)
+    b = b[drawn]
+    reach = np.abs(b[..., 4]) + np.abs(b[..., 5]) + 1.5  # the box's footprint radius with the filter's reach
+    c0 = max(0, int(math.floor(float((b[..., 0] - reach).min()))))
+    r0 = max(0, int(math.floor(float((b[..., 1] - reach).min()))))
+    c1 = min(size, int(math.ceil(float((b[..., 0] + reach).max()))))
+    r1 = min(size, int(math.ceil(float((b[..., 1] + reach).max()))))
     if c1 <= c0 or r1 <= r0:
         return
-    col = lambda k: b[:, k].reshape(n, 1, 1)  # noqa: E731
-    du = (np.arange(c0, c1, dtype=np.float32) + 0.5)[None, None, :] - col(0)  # (n, 1, w)
-    dv = (np.arange(r0, r1, dtype=np.float32) + 0.5)[None, :, None] - col(1)  # (n, h, 1)
+    m = len(drawn)
+    col = lambda k: b[..., k].reshape(m, n, 1, 1)  # noqa: E731
+    du = (np.arange(c0, c1, dtype=np.float32) + 0.5)[None, None, None, :] - col(0)  # (B, n, 1, w)
+    dv = (np.arange(r0, r1, dtype=np.float32) + 0.5)[None, None, :, None] - col(1)  # (B, n, h, 1)
     c, sn = col(2), col(3)
     # image offset (du, dv) = (−y, −x) in agent pixels; box axes: along = x·c + y·s, across = −x·s + y·c;
-    # both axes at once: (2, n, h, w) against half sizes (2, n, 1, 1)
+    # both axes at once: (2, B, n, h, w) against half sizes (2, B, n, 1, 1)
     axes = np.stack(np.broadcast_arrays(-(dv * c) - du * sn, dv * sn - du * c))
-    ov = _overlap_1d(axes, b[:, 4:6].T.reshape(2, n, 1, 1))
-    alpha = ov[0] * ov[1]  # (n, h, w)
+    ov = _overlap_1d(axes, np.moveaxis(b[..., 4:6], -1, 0).reshape(2, m, n, 1, 1))
+    alpha = ov[0] * ov[1]  # (B, n, h, w)
     keep = 1.0 - alpha
-    after = np.ones_like(alpha)  # after[i] = Π over newer boxes j > i of (1 − αⱼ)
+    after = np.ones_like(alpha)  # after[:, i] = Π over newer boxes j > i of (1 − αⱼ)
     if n > 1:
-        after[:-1] = np.cumprod(keep[:0:-1], axis=0)[::-1]
-    brightness = np.maximum(0.0, 1.0 - (n - 1 - np.arange(n, dtype=np.float32)) * spec.fade_delta).reshape(n, 1, 1)
-    red = (alpha * after * (255.0 * brightness)).sum(axis=0)
-    through = after[0] * keep[0]  # Π over all boxes of (1 − α)
-    patch = image[r0:r1, c0:c1].astype(np.float32)
-    patch *= through[:, :, None]
+        after[:, :-1] = np.cumprod(keep[:, :0:-1], axis=1)[:, ::-1]
+    brightness = np.maximum(0.0, 1.0 - (n - 1 - np.arange(n, dtype=np.float32)) * spec.fade_delta).reshape(1, n, 1, 1)
+    red = (alpha * after * (255.0 * brightness)).sum(axis=1)  # (B, h, w)
+    through = after[:, 0] * keep[:, 0]  # Π over all boxes of (1 − α)
+    sel = images[drawn, r0:r1, c0:c1] if m < len(boxes) else images[:, r0:r1, c0:c1]
+    patch = sel.astype(np.float32)
+    patch *= through[..., None]
     patch[..., 0] += red
-    image[r0:r1, c0:c1] = np.rint(patch).astype(np.uint8)
+    out = np.rint(patch).astype(np.uint8)
+    if m < len(boxes):
+        images[drawn, r0:r1, c0:c1] = out
+    else:
+        images[:, r0:r1, c0:c1] = out
 
 
 def draw_history(
@@ -365,6 +398,26 @@ def draw_history(
         _draw_history_subpixel(image, boxes, spec)
 
 
+def _map_layer(
+    site_map: "SiteMap",
+    history: "ResampledHistory",
+    vehicle_size_m: tuple[float, float],
+    spec: RasterSpec,
+    img: npt.NDArray[np.uint8],
+) -> "ResampledHistory":
+    """Check one agent's inputs, write its map layer into ``img`` (S, S, 3) and return its anchored history."""
+    length_m, width_m = vehicle_size_m
+    if not (length_m > 0 and width_m > 0 and math.isfinite(length_m) and math.isfinite(width_m)):
+        raise ValueError(f"vehicle_size_m {vehicle_size_m!r} must be positive finite (length, width)")
+    if len(history) > spec.history_steps:
+        raise ValueError(f"history has {len(history)} states; the spec draws at most {spec.history_steps}")
+    if img.shape != (spec.size_px, spec.size_px, 3):
+        raise ValueError(f"out has shape {img.shape}, expected {(spec.size_px, spec.size_px, 3)}")
+    history = anchored(history, spec.anchor)
+    cv2.cvtColor(rasterize_map(site_map, history.newest_pose, spec), cv2.COLOR_GRAY2RGB, dst=img)
+    return history
+
+
 def rasterize(
     site_map: "SiteMap",
     history: "ResampledHistory",
@@ -378,18 +431,8 @@ def rasterize(
     ``spec.anchor`` (the raster is centred there either way); ``vehicle_size_m`` = (length, width).
     ``out`` (S, S, 3) may be given to write in place (batched form, memmaps).
     """
-    length_m, width_m = vehicle_size_m
-    if not (length_m > 0 and width_m > 0 and math.isfinite(length_m) and math.isfinite(width_m)):
-        raise ValueError(f"vehicle_size_m {vehicle_size_m!r} must be positive finite (length, width)")
-    if len(history) > spec.history_steps:
-        raise ValueError(f"history has {len(history)} states; the spec draws at most {spec.history_steps}")
-    history = anchored(history, spec.anchor)
-    mask = rasterize_map(site_map, history.newest_pose, spec)
     img = out if out is not None else np.empty((spec.size_px, spec.size_px, 3), dtype=np.uint8)
-    if img.shape != (spec.size_px, spec.size_px, 3):
-        raise ValueError(f"out has shape {img.shape}, expected {(spec.size_px, spec.size_px, 3)}")
-    cv2.cvtColor(mask, cv2.COLOR_GRAY2RGB, dst=img)
-    draw_history(img, history, vehicle_size_m, spec)
+    draw_history(img, _map_layer(site_map, history, vehicle_size_m, spec, img), vehicle_size_m, spec)
     return img
 
 
@@ -400,11 +443,19 @@ def rasterize_batch(
     spec: RasterSpec,
     out: npt.NDArray[np.uint8] | None = None,
 ) -> npt.NDArray[np.uint8]:
-    """Many agents of one site: (B, S, S, 3) uint8, written into ``out`` when given."""
+    """Many agents of one site: (B, S, S, 3) uint8, written into ``out`` when given; each image equals
+    :func:`rasterize`'s bit for bit (version 2 draws every agent's boxes in one pass)."""
     if len(histories) != len(vehicle_sizes_m):
         raise ValueError(f"{len(histories)} histories but {len(vehicle_sizes_m)} vehicle sizes")
     b = len(histories)
     arr = out if out is not None else np.empty((b, spec.size_px, spec.size_px, 3), dtype=np.uint8)
+    boxes = []
     for i, (h, vs) in enumerate(zip(histories, vehicle_sizes_m)):
-        rasterize(site_map, h, vs, spec, out=arr[i])
+        anchored_h = _map_layer(site_map, h, vs, spec, arr[i])
+        if spec.version == 1:
+            draw_history(arr[i], anchored_h, vs, spec)
+        else:
+            boxes.append(_history_boxes(anchored_h, vs, spec))
+    if spec.version != 1:
+        _draw_histories_subpixel(arr, boxes, spec)
     return arr

@@ -185,3 +185,26 @@ def test_subpixel_raster_moves_a_little_for_a_tiny_pose_change() -> None:
                        (0.1, 0.1), get_preset("cpu96"))
         flips += int((np.abs(s1.astype(int) - s2.astype(int)) == 255).any())
     assert flips > 0
+
+
+def test_subpixel_batch_equals_each_agent_drawn_alone() -> None:
+    """The v2 batch draws every agent's boxes in one pass, short histories padded with empty boxes: each image is
+    the single-agent raster bit for bit, whatever the mix of lengths, speeds, headings, sizes and places."""
+    site = parse_site_map(map_doc([box(-60, -8, 60, 8), box(-8, -60, 8, 60)]))  # a cross: edges in every image
+    rng = np.random.default_rng(3)
+    hists, sizes = [], []
+    for _ in range(40):  # more than one chunk of agents
+        n = int(rng.integers(1, 7))
+        h = float(rng.uniform(-math.pi, math.pi))
+        speed = float(rng.choice([0.0, 0.4, 3.0, 9.0]))
+        t = np.arange(n) * 0.5
+        hd = h + np.cumsum(rng.normal(0.0, 0.05, n))
+        x = np.cumsum(np.cos(hd)) * speed * 0.5 + rng.uniform(-70, 70)  # some agents off the map
+        y = np.cumsum(np.sin(hd)) * speed * 0.5 + rng.uniform(-20, 20)
+        hists.append(resample(t, x, y, hd, np.full(n, speed)))
+        sizes.append((float(rng.uniform(4, 14)), float(rng.uniform(2, 6))))
+    for spec in (TINY2, get_preset("cpu96v3")):
+        batch = rasterize_batch(site, hists, sizes, spec)
+        for i, (hh, vs) in enumerate(zip(hists, sizes)):
+            np.testing.assert_array_equal(batch[i], rasterize(site, hh, vs, spec), err_msg=f"{spec.name} agent {i}")
+        assert (batch[..., 1] < batch[..., 0]).any()  # boxes were drawn (red over white ground)
