@@ -159,6 +159,30 @@ def _plausible(arrs: dict[str, npt.NDArray[np.float64]], max_gap_s: float) -> bo
     return True
 
 
+def plausible_many(histories: "list[dict[str, npt.NDArray[np.float64]]]", max_gap_s: float) -> npt.NDArray[np.bool_]:
+    """Per history (columns ``t, x, y, heading, speed, accel, yaw_rate`` as float arrays, NaN in accel / yaw rate
+    meaning not given): whether it passes every check of :func:`validate_arrays`, all histories in one pass over
+    their concatenation (a request's agents at once instead of a dozen numpy calls each). False sends a history
+    through :func:`validate_arrays`, which names the problem."""
+    lengths = np.array([h["t"].shape[0] for h in histories], dtype=np.int64)
+    ok = lengths > 0  # an empty history goes to validate_arrays
+    if not ok.any():
+        return ok
+    kept = [h for h, n in zip(histories, lengths.tolist()) if n > 0]
+    cat = {k: np.concatenate([h[k] for h in kept]) for k in ("t", "x", "y", "heading", "speed", "accel", "yaw_rate")}
+    bad = ~np.isfinite(np.stack([cat["t"], cat["x"], cat["y"], cat["heading"], cat["speed"]])).all(axis=0)
+    bad |= np.isinf(cat["accel"]) | np.isinf(cat["yaw_rate"])
+    s = cat["speed"]
+    bad |= ~((s >= 0.0) & (s <= MAX_SPEED_MPS))
+    starts = np.concatenate([[0], np.cumsum(lengths[ok])[:-1]])  # strictly increasing: every kept history has a state
+    dt = np.diff(cat["t"])
+    step_bad = ~((dt > 0.0) & (dt <= max_gap_s))
+    step_bad[starts[1:] - 1] = False  # the step from one history's last state to the next one's first
+    bad[1:] |= step_bad
+    ok[ok] = np.add.reduceat(bad.astype(np.int64), starts) == 0
+    return ok
+
+
 def _unwrap(heading: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """``np.unwrap`` (period 2π), skipped when no step reaches π: then it would return its input unchanged."""
     if heading.shape[0] < 2 or float(np.abs(np.diff(heading)).max()) < math.pi:
@@ -201,15 +225,17 @@ def resample(
     steps: int = 6,
     step_s: float = 0.5,
     max_gap_s: float = DEFAULT_MAX_GAP_S,
+    checked: bool = False,
 ) -> ResampledHistory:
-    """Validate, then resample onto ``t_newest − K·step_s`` for K = steps−1 … 0 (only K within the history).
+    """Validate (unless ``checked``: :func:`plausible_many` passed it), then resample onto ``t_newest − K·step_s`` for K = steps−1 … 0 (only K within the history).
 
     NaN in ``accel`` / ``yaw_rate`` (or ``None``) is filled by finite differences of speed /
     unwrapped heading over the raw states.
     """
     if steps < 1 or not (step_s > 0 and math.isfinite(step_s)):
         raise ValueError(f"steps={steps!r} and step_s={step_s!r} must be ≥ 1 and > 0")
-    validate_arrays(t, x, y, heading, speed, accel, yaw_rate, max_gap_s=max_gap_s)
+    if not checked:
+        validate_arrays(t, x, y, heading, speed, accel, yaw_rate, max_gap_s=max_gap_s)
     tt = np.asarray(t, dtype=np.float64)
     xx = np.asarray(x, dtype=np.float64)
     yy = np.asarray(y, dtype=np.float64)

@@ -28,7 +28,7 @@ import numpy.typing as npt
 from pydantic import BaseModel, ValidationError
 
 from service.errors import RequestInvalid, TooLarge
-from service.history import MAX_SPEED_MPS, HistoryError, ResampledHistory, anchored, resample
+from service.history import MAX_SPEED_MPS, HistoryError, ResampledHistory, anchored, plausible_many, resample
 from service.maps import SiteMap
 from service.raster import RasterSpec
 from service.schemas import (
@@ -307,10 +307,12 @@ def intake(req: PredictRequest, site: SiteMap, spec: RasterSpec, *, max_history_
     histories: list[ResampledHistory] = []
     sizes: list[tuple[float, float]] = []
     warnings: list[list[dict[str, str]]] = []
+    checked = plausible_many(cols, max_gap_s).tolist()  # every agent's checks at once; a failing one is named below
     for i, (agent, c) in enumerate(zip(req.agents, cols)):
         try:
             h = anchored(resample(c["t"], c["x"], c["y"], c["heading"], c["speed"], c["accel"], c["yaw_rate"],
-                                  steps=spec.history_steps, step_s=spec.history_step_s, max_gap_s=max_gap_s),
+                                  steps=spec.history_steps, step_s=spec.history_step_s, max_gap_s=max_gap_s,
+                                  checked=checked[i]),
                          spec.anchor)
         except HistoryError as exc:
             loc: list[str | int] = ["body", "agents", i, "history"]

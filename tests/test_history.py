@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from service.history import HistoryError, resample, resample_states
+from service.history import HistoryError, plausible_many, resample, resample_states, validate_arrays
 
 
 def _line(n: int = 31, dt: float = 0.1, v: float = 5.0, heading: float = 0.0):  # type: ignore[no-untyped-def]
@@ -113,3 +113,40 @@ def test_derived_rates_fit_a_line_over_the_last_two_seconds() -> None:
         fit.append(resample(t, t * 3.0, np.zeros_like(t), course, np.full(len(t), 3.0)).yaw_rate[-1])
         two_point.append(course[-1] - course[-2])
     assert np.std(fit) < 0.6 * np.std(two_point)
+
+
+def test_plausible_many_agrees_with_validate_arrays_history_by_history() -> None:
+    """The one-pass check of a request's agents passes exactly the histories validate_arrays passes, whatever breaks
+    where: bad values in any column, first or last state, steps across the boundary between two histories."""
+    rng = np.random.default_rng(7)
+    nan, inf = math.nan, math.inf
+    spoils = [
+        lambda c, j: c["x"].__setitem__(j, nan), lambda c, j: c["heading"].__setitem__(j, inf),
+        lambda c, j: c["t"].__setitem__(j, nan), lambda c, j: c["speed"].__setitem__(j, -0.1),
+        lambda c, j: c["speed"].__setitem__(j, 1e3), lambda c, j: c["accel"].__setitem__(j, -inf),
+        lambda c, j: c["yaw_rate"].__setitem__(j, inf), lambda c, j: c["t"].__setitem__(j, c["t"][j - 1] if j else 0.0),
+        lambda c, j: c["t"].__setitem__(slice(j, None), c["t"][j:] + 30.0),  # a gap over the limit
+        lambda c, j: c["accel"].__setitem__(j, nan),  # allowed: derived
+    ]
+    for trial in range(60):
+        hists = []
+        for _ in range(int(rng.integers(1, 6))):
+            n = int(rng.integers(1, 9))
+            t0 = float(rng.choice([1.7e9, 0.0, -5.0]))
+            c = {"t": t0 + np.cumsum(rng.uniform(0.05, 1.0, n)), "x": rng.normal(0, 50, n), "y": rng.normal(0, 50, n),
+                 "heading": rng.uniform(-3, 3, n), "speed": rng.uniform(0, 15, n),
+                 "accel": rng.normal(0, 1, n), "yaw_rate": np.full(n, nan) if rng.random() < 0.3 else rng.normal(0, .1, n)}
+            if rng.random() < 0.4:
+                spoils[int(rng.integers(len(spoils)))](c, int(rng.integers(n)))
+            hists.append(c)
+        expected = []
+        for c in hists:
+            try:
+                validate_arrays(c["t"], c["x"], c["y"], c["heading"], c["speed"], c["accel"], c["yaw_rate"], max_gap_s=5.0)
+                expected.append(True)
+            except HistoryError:
+                expected.append(False)
+        assert plausible_many(hists, 5.0).tolist() == expected, trial
+    empty = {k: np.empty(0) for k in ("t", "x", "y", "heading", "speed", "accel", "yaw_rate")}
+    one = {k: np.zeros(1) for k in empty}
+    assert plausible_many([empty, one, empty], 5.0).tolist() == [False, True, False]
