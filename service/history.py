@@ -198,19 +198,25 @@ DERIVE_WINDOW_S = 2.0
 
 def _derive(values: npt.NDArray[np.float64], t: npt.NDArray[np.float64],
             window_s: float = DERIVE_WINDOW_S) -> npt.NDArray[np.float64]:
-    """d(values)/dt at each state: least-squares slope over the trailing ``window_s`` (≥ 2 states)."""
+    """d(values)/dt at each state: least-squares slope over the trailing ``window_s`` (≥ 2 states; the first state:
+    the slope to the next one). Every window at once, as rows of a masked (n, longest window) matrix, in time and
+    value relative to the window's newest state (the slope is the same; epoch-second times keep their digits)."""
     n = values.shape[0]
     if n < 2:
         return np.zeros_like(values)
-    out = np.empty(n, dtype=np.float64)
-    start = np.searchsorted(t, t - window_s - 1e-9, side="left")
-    for i in range(n):
-        j = min(int(start[i]), i - 1) if i > 0 else 0
-        k = i + 1 if i > 0 else 2  # the first state: the slope to the next one
-        tt, vv = t[j:k], values[j:k]
-        dt = tt - tt.mean()
-        out[i] = float(np.dot(dt, vv - vv.mean()) / np.dot(dt, dt))
-    return out
+    i = np.arange(n)
+    first = np.minimum(np.searchsorted(t, t - window_s - 1e-9, side="left"), i - 1)
+    first[0] = 0
+    last = np.maximum(i, 1)  # inclusive: the first state's window is states 0 and 1
+    length = last - first + 1
+    col = np.arange(int(length.max()))
+    mask = col[None, :] < length[:, None]
+    idx = np.minimum(first[:, None] + col[None, :], last[:, None])  # past a window's end: its newest state again
+    tt = np.where(mask, t[idx] - t[last][:, None], 0.0)
+    vv = np.where(mask, values[idx] - values[last][:, None], 0.0)
+    dt = np.where(mask, tt - (tt.sum(axis=1) / length)[:, None], 0.0)
+    dv = vv - (vv.sum(axis=1) / length)[:, None]
+    return np.asarray((dt * dv).sum(axis=1) / (dt * dt).sum(axis=1), dtype=np.float64)
 
 
 def resample(

@@ -150,3 +150,29 @@ def test_plausible_many_agrees_with_validate_arrays_history_by_history() -> None
     empty = {k: np.empty(0) for k in ("t", "x", "y", "heading", "speed", "accel", "yaw_rate")}
     one = {k: np.zeros(1) for k in empty}
     assert plausible_many([empty, one, empty], 5.0).tolist() == [False, True, False]
+
+
+def _derive_one_window_at_a_time(values: np.ndarray, t: np.ndarray, window_s: float = 2.0) -> np.ndarray:
+    """The estimator's definition, state by state: the least-squares slope over the trailing window."""
+    n = values.shape[0]
+    out = np.zeros(n)
+    for i in range(n):
+        j = 0 if i == 0 else min(int(np.searchsorted(t, t[i] - window_s - 1e-9, side="left")), i - 1)
+        k = 2 if i == 0 else i + 1
+        tt, vv = t[j:k] - t[0], values[j:k]
+        out[i] = np.polyfit(tt, vv, 1)[0]
+    return out
+
+
+def test_derived_rates_are_the_trailing_least_squares_slope() -> None:
+    from service.history import _derive
+
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        n = int(rng.integers(2, 40))
+        t = float(rng.choice([1.7e9, 0.0])) + np.cumsum(rng.choice([0.1, 0.5, 1.0]) * rng.uniform(0.7, 1.3, n))
+        v = np.cumsum(rng.normal(0, 0.3, n)) + float(rng.uniform(-20, 20))
+        np.testing.assert_allclose(_derive(v, t), _derive_one_window_at_a_time(v, t), rtol=1e-6, atol=1e-9)
+    assert _derive(np.array([3.0]), np.array([5.0])).tolist() == [0.0]
+    t = np.arange(10) * 0.5
+    np.testing.assert_allclose(_derive(2.5 * t + 1.0, t), 2.5, rtol=1e-12)  # a straight line: its slope everywhere
