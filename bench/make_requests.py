@@ -9,6 +9,11 @@ times shifted to a Unix epoch. The benchmark then sends what a dispatch system w
 on their roads, most of their predicted modes on drivable ground. (Agents dropped at random
 pixels with random headings, the benchmark's ``--agents random``, mostly point off the road.)
 Deterministic for a given ``--seed``.
+
+    python bench/make_requests.py --strip-derivatives bench/requests/pit-000-001.json
+
+writes the same agents with accel and yaw rate left out of every state (``…-no-derivatives.json``), as a feed
+without a CAN bus or IMU sends them: the service then derives both from speed and heading.
 """
 
 from __future__ import annotations
@@ -34,7 +39,11 @@ def main() -> int:
     ap.add_argument("--agents", type=int, default=64)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--strip-derivatives", type=Path, metavar="REQUESTS",
+                    help="write this workload again without accel and yaw rate, and do nothing else")
     a = ap.parse_args()
+    if a.strip_derivatives:
+        return _strip_derivatives(a.strip_derivatives, a.out)
     from model_export.world.tracks_io import read_tracks
 
     if not (REPO / "maps" / f"{a.site}.geojson").is_file():
@@ -76,6 +85,19 @@ def main() -> int:
            "agents": agents}
     out.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
     print(f"wrote {out} ({len(agents)} agents, {out.stat().st_size / 1024:.0f} KiB)")
+    return 0
+
+
+def _strip_derivatives(src: Path, out: Path | None) -> int:
+    doc = json.loads(src.read_text())
+    for agent in doc["agents"]:
+        for state in agent["history"]:
+            state.pop("accel", None)
+            state.pop("yaw_rate", None)
+    doc["source"] = f"{src.name} with accel and yaw rate left out"
+    out = out or src.with_name(f"{src.stem}-no-derivatives.json")
+    out.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
+    print(f"wrote {out} ({len(doc['agents'])} agents, {out.stat().st_size / 1024:.0f} KiB)")
     return 0
 
 
