@@ -168,6 +168,8 @@ def plausible_many(histories: "list[dict[str, npt.NDArray[np.float64]]]", max_ga
     ok = lengths > 0  # an empty history goes to validate_arrays
     if not ok.any():
         return ok
+    if len(histories) == 1:  # one agent: the plain checks cost half the concatenation's
+        return np.array([_plausible(histories[0], max_gap_s)])
     kept = [h for h, n in zip(histories, lengths.tolist()) if n > 0]
     cat = {k: np.concatenate([h[k] for h in kept]) for k in ("t", "x", "y", "heading", "speed", "accel", "yaw_rate")}
     bad = ~np.isfinite(np.stack([cat["t"], cat["x"], cat["y"], cat["heading"], cat["speed"]])).all(axis=0)

@@ -333,17 +333,19 @@ def _draw_histories_subpixel(images: npt.NDArray[np.uint8], boxes: Sequence[list
 
 def _draw_chunk_subpixel(images: npt.NDArray[np.uint8], boxes: Sequence[list[Box]], spec: RasterSpec) -> None:
     size = spec.size_px
-    n = max((len(bx) for bx in boxes), default=0)
+    lengths = [len(bx) for bx in boxes]
+    n = max(lengths, default=0)
     if n == 0:
         return
-    b = np.zeros((len(boxes), n, 6), dtype=np.float32)  # (B, n, 6): uc, vc, cos, sin, half length, half width (px)
-    drawn = []
-    for k, bx in enumerate(boxes):
-        if bx:
-            b[k, n - len(bx):] = bx
-            b[k, :n - len(bx), :2] = bx[0][:2]  # empty boxes where the oldest is: they widen no patch
-            drawn.append(k)
-    b = b[drawn]
+    drawn = [k for k, nk in enumerate(lengths) if nk]
+    if min(lengths) == n:  # the usual case: every agent has the whole history
+        b = np.array(boxes, dtype=np.float32)  # (B, n, 6): uc, vc, cos, sin, half length, half width (px)
+    else:
+        b = np.zeros((len(drawn), n, 6), dtype=np.float32)
+        for row, k in enumerate(drawn):
+            bx = boxes[k]
+            b[row, n - len(bx):] = bx
+            b[row, :n - len(bx), :2] = bx[0][:2]  # empty boxes where the oldest is: they widen no patch
     reach = np.abs(b[..., 4]) + np.abs(b[..., 5]) + 1.5  # the box's footprint radius with the filter's reach
     c0 = max(0, int(math.floor(float((b[..., 0] - reach).min()))))
     r0 = max(0, int(math.floor(float((b[..., 1] - reach).min()))))
@@ -359,12 +361,13 @@ def _draw_chunk_subpixel(images: npt.NDArray[np.uint8], boxes: Sequence[list[Box
     # image offset (du, dv) = (−y, −x) in agent pixels; box axes: along = x·c + y·s, across = −x·s + y·c;
     # both axes at once: (2, B, n, h, w) against half sizes (2, B, n, 1, 1)
     axes = np.stack(np.broadcast_arrays(-(dv * c) - du * sn, dv * sn - du * c))
-    ov = _overlap_1d(axes, np.moveaxis(b[..., 4:6], -1, 0).reshape(2, m, n, 1, 1))
+    ov = _overlap_1d(axes, b[..., 4:6].transpose(2, 0, 1).reshape(2, m, n, 1, 1))
     alpha = ov[0] * ov[1]  # (B, n, h, w)
     keep = 1.0 - alpha
-    after = np.ones_like(alpha)  # after[:, i] = Π over newer boxes j > i of (1 − αⱼ)
-    if n > 1:
-        after[:, :-1] = np.cumprod(keep[:, :0:-1], axis=1)[:, ::-1]
+    after = np.empty_like(alpha)  # after[:, i] = Π over newer boxes j > i of (1 − αⱼ), newest factor first
+    after[:, n - 1] = 1.0
+    for i in range(n - 2, -1, -1):  # a loop of n − 1 products: cumprod over the reversed axis is slower
+        np.multiply(after[:, i + 1], keep[:, i + 1], out=after[:, i])
     brightness = np.maximum(0.0, 1.0 - (n - 1 - np.arange(n, dtype=np.float32)) * spec.fade_delta).reshape(1, n, 1, 1)
     red = (alpha * after * (255.0 * brightness)).sum(axis=1)  # (B, h, w)
     through = after[:, 0] * keep[:, 0]  # Π over all boxes of (1 − α)
