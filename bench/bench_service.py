@@ -20,7 +20,9 @@
 Workload (``--requests``): by default ``bench/requests/pit-000-001.json``, 64 recorded 2.5 s
 histories (10 Hz) of the generator's drivers on a test-split site (``bench/make_requests.py``);
 ``random`` drops agents on random drivable pixels with random headings instead (most of their
-modes leave the road, which exercises the filter's slow path).
+modes leave the road, which exercises the filter's slow path);
+``bench/requests/pit-000-001-no-derivatives.json`` is the recorded one without accel and yaw rate
+(``make_requests.py --strip-derivatives``), so the service derives both, as for most fleet feeds.
 
 The client shares the machine's cores with the server: on a small machine its own CPU use
 lowers the measured throughput.
