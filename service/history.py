@@ -237,8 +237,8 @@ def resample(
 ) -> ResampledHistory:
     """Validate (unless ``checked``: :func:`plausible_many` passed it), then resample onto ``t_newest − K·step_s`` for K = steps−1 … 0 (only K within the history).
 
-    NaN in ``accel`` / ``yaw_rate`` (or ``None``) is filled by finite differences of speed /
-    unwrapped heading over the raw states.
+    NaN in ``accel`` / ``yaw_rate`` (or ``None``) is filled from the raw states: the slope of speed / unwrapped
+    heading over the trailing ``DERIVE_WINDOW_S`` (:func:`_derive`).
     """
     if steps < 1 or not (step_s > 0 and math.isfinite(step_s)):
         raise ValueError(f"steps={steps!r} and step_s={step_s!r} must be ≥ 1 and > 0")
