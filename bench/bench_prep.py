@@ -33,7 +33,7 @@ def main() -> int:
     ap.add_argument("--agents", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=300)
     a = ap.parse_args()
-    from service.intake import intake, parse_request
+    from service.intake import Intake, intake, parse_request
     from service.maps import load_site_map
     from service.raster import get_preset, prepare_site, rasterize_batch
     from service.schemas import PredictRequest
@@ -49,21 +49,18 @@ def main() -> int:
     out = np.empty((n, spec.size_px, spec.size_px, 3), dtype=np.uint8)
     req = parse_request(body, PredictRequest)
 
-    def checked() -> object:
-        return intake(req, site, spec, max_history_states=600, max_gap_s=2.0, bounds_margin_m=50.0)
+    def checked(r: PredictRequest) -> Intake:
+        return intake(r, site, spec, max_history_states=600, max_gap_s=2.0, bounds_margin_m=50.0)
 
-    agents = checked()
+    def drawn(got: Intake) -> object:
+        return rasterize_batch(site, got.histories, got.sizes_m, spec, out=out)
 
-    def all_three() -> None:
-        r = parse_request(body, PredictRequest)
-        got = intake(r, site, spec, max_history_states=600, max_gap_s=2.0, bounds_margin_m=50.0)
-        rasterize_batch(site, got.histories, got.sizes_m, spec, out=out)
-
+    agents = checked(req)
     stages: dict[str, Callable[[], object]] = {
         "parse": lambda: parse_request(body, PredictRequest),
-        "intake": checked,
-        "rasterize": lambda: rasterize_batch(site, agents.histories, agents.sizes_m, spec, out=out),  # type: ignore[attr-defined]
-        "all": all_three,
+        "intake": lambda: checked(req),
+        "rasterize": lambda: drawn(agents),
+        "all": lambda: drawn(checked(parse_request(body, PredictRequest))),
     }
     print(f"workload {a.requests.name}: {n} agents per body, preset {spec.name}; median ms per agent over "
           f"{a.repeats} bodies")

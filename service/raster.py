@@ -329,9 +329,6 @@ def _draw_histories_subpixel(images: npt.NDArray[np.uint8], boxes: Sequence[list
     terms of exactly 0): each image comes out bit for bit as if drawn alone. The numpy calls are most of one agent's
     cost, so a pass over a few agents costs little more than one.
     """
-    if len(boxes) <= 1:
-        _draw_chunk_subpixel(images, boxes, spec)
-        return
     # agents of like footprints together (each pass covers the union of its agents' patches): by the extent of
     # their boxes along the image's rows and columns
     def extent(k: int) -> tuple[float, float]:
@@ -341,23 +338,21 @@ def _draw_histories_subpixel(images: npt.NDArray[np.uint8], boxes: Sequence[list
         vs = [b[1] for b in bx]
         us = [b[0] for b in bx]
         return (max(vs) - min(vs), max(us) - min(us))
-    order = sorted(range(len(boxes)), key=extent)
+    order = sorted(range(len(boxes)), key=extent) if len(boxes) > BOX_CHUNK_AGENTS else list(range(len(boxes)))
     for lo in range(0, len(order), BOX_CHUNK_AGENTS):
-        idx = order[lo:lo + BOX_CHUNK_AGENTS]
-        sub = images[idx]
-        _draw_chunk_subpixel(sub, [boxes[k] for k in idx], spec)
-        images[idx] = sub
+        _draw_chunk_subpixel(images, [k for k in order[lo:lo + BOX_CHUNK_AGENTS] if boxes[k]], boxes, spec)
 
 
-def _draw_chunk_subpixel(images: npt.NDArray[np.uint8], boxes: Sequence[list[Box]], spec: RasterSpec) -> None:
-    size = spec.size_px
-    lengths = [len(bx) for bx in boxes]
-    n = max(lengths, default=0)
-    if n == 0:
+def _draw_chunk_subpixel(images: npt.NDArray[np.uint8], drawn: list[int], boxes: Sequence[list[Box]],
+                         spec: RasterSpec) -> None:
+    """The boxes of the agents ``drawn`` (indices into ``images`` and ``boxes``, each with at least one box)."""
+    if not drawn:
         return
-    drawn = [k for k, nk in enumerate(lengths) if nk]
+    size = spec.size_px
+    lengths = [len(boxes[k]) for k in drawn]
+    n = max(lengths)
     if min(lengths) == n:  # the usual case: every agent has the whole history
-        b = np.array(boxes, dtype=np.float32)  # (B, n, 6): uc, vc, cos, sin, half length, half width (px)
+        b = np.array([boxes[k] for k in drawn], dtype=np.float32)  # (B, n, 6): uc, vc, cos, sin, half sizes (px)
     else:
         b = np.zeros((len(drawn), n, 6), dtype=np.float32)
         for row, k in enumerate(drawn):
@@ -389,15 +384,10 @@ def _draw_chunk_subpixel(images: npt.NDArray[np.uint8], boxes: Sequence[list[Box
     brightness = np.maximum(0.0, 1.0 - (n - 1 - np.arange(n, dtype=np.float32)) * spec.fade_delta).reshape(1, n, 1, 1)
     red = (alpha * after * (255.0 * brightness)).sum(axis=1)  # (B, h, w)
     through = after[:, 0] * keep[:, 0]  # Π over all boxes of (1 − α)
-    sel = images[drawn, r0:r1, c0:c1] if m < len(boxes) else images[:, r0:r1, c0:c1]
-    patch = sel.astype(np.float32)
+    patch = images[drawn, r0:r1, c0:c1].astype(np.float32)
     patch *= through[..., None]
     patch[..., 0] += red
-    out = np.rint(patch).astype(np.uint8)
-    if m < len(boxes):
-        images[drawn, r0:r1, c0:c1] = out
-    else:
-        images[:, r0:r1, c0:c1] = out
+    images[drawn, r0:r1, c0:c1] = np.rint(patch).astype(np.uint8)
 
 
 def draw_history(
