@@ -278,22 +278,30 @@ def client(url: str, maps: Path, seconds: float, connections: int, requests: str
     stop = time.perf_counter() + seconds
 
     def hammer(k: int) -> None:
-        with httpx.Client(base_url=url, timeout=30.0) as c:
+        # the raw client, as for the latencies: httpx's per-request Python (building the request, reading a 32-agent
+        # answer through h11) ran on the same 2 cores as the server and took CPU the service would otherwise have
+        host, port = url.removeprefix("http://").split(":")
+        c = RawClient(host, int(port))
+        raw = c.request_bytes("/predict", b32)
+        try:
             while time.perf_counter() < stop and counts[k] < 100_000:
-                r = c.post("/predict", content=b32, headers=headers)
-                if r.status_code == 200:
+                status, _ = c.send(raw)
+                if status == 200:
                     counts[k] += 32
                 else:
                     errors[k] += 1
+        finally:
+            c.close()
 
     threads = [threading.Thread(target=hammer, args=(k,)) for k in range(connections)]
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    dt = time.perf_counter() - t0
-    res["saturation"] = {"connections": connections, "agents_s": sum(counts) / dt, "non_200": sum(errors)}
+    dt, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    res["saturation"] = {"connections": connections, "agents_s": sum(counts) / dt, "non_200": sum(errors),
+                         "client_cpu_share": cpu / dt}
     return res
 
 
@@ -361,7 +369,7 @@ def main() -> int:
     print("  server side, 1-agent requests (mean ms): " + "  ".join(f"{k} {sm[k]:.3f}" for k in STAGES if k in sm))
     sat = svc["saturation"]
     print(f"service throughput at saturation ({sat['connections']} connections x 32 agents): {sat['agents_s']:.0f} agents/s"
-          f" (non-200: {sat['non_200']})")
+          f" (non-200: {sat['non_200']}; the client process used {sat['client_cpu_share']:.2f} of a CPU)")
     print(f"throughput ratio service / bare batch-32: {ratio:.2f}  (target >= 0.8: {'met' if ratio >= 0.8 else 'NOT met'})")
     print(f"1-agent p50 - bare batch-1: {gap:.2f} ms  (target <= 2 ms: {'met' if gap <= 2.0 else 'NOT met'})")
     if args.starts > 1:

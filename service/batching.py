@@ -18,8 +18,9 @@ adds no latency and a busy one forms large batches.
 
 Fair batching: no call carries more than ``max_batch`` agents. A request larger than that is split into
 chunks over several calls (its agents are still answered together, when the last chunk is done), and each
-call shares its ``max_batch`` places max-min fairly among the queued requests (:func:`fair_shares`): a
-small request waiting behind a large one rides in the very next call instead of waiting for all of it.
+call gives its ``max_batch`` places first to the small queued requests, whole, then to the oldest
+(:func:`fair_shares`): a small request waiting behind a large one rides in the very next call instead of
+waiting for all of it, and large requests are answered in arrival order.
 
 Bounded queue: agents admitted but not yet running (being prepared or queued) may not exceed
 ``max_queue_agents``; :meth:`admit` refuses beyond that with ``Unavailable("queue_full")``. ``backlog`` (optional)
@@ -90,21 +91,24 @@ class _Job:
 
 
 def fair_shares(remaining: list[int], capacity: int) -> list[int]:
-    """Max-min fair split of ``capacity`` places among requests needing ``remaining`` agents (queue order).
+    """Split ``capacity`` places among requests needing ``remaining`` agents (queue order): the small requests ride
+    along whole, then the oldest requests take what is left, in arrival order.
 
-    Requests needing less than an equal share get all they need; the rest split what is left equally; places
-    left over by rounding go to the oldest requests first. Every share is at most what its request needs.
+    From the smallest need up, a request that needs no more than an equal share of the places still left gets all it
+    needs; the places left then go to the oldest requests first. Every share is at most what its request needs.
+    Large requests are not split evenly between them: requests of like size then finished together and prepared
+    their next ones together while onnxruntime waited (the 32-agent bench: onnxruntime busy 80 % of the time against
+    98 % in arrival order, docs/model.md, Benchmarks).
     """
     shares = [0] * len(remaining)
     left = capacity
     order = sorted(range(len(remaining)), key=lambda i: (remaining[i], i))
     for k, i in enumerate(order):
         equal = left // (len(order) - k)
-        if equal == 0:  # more requests than places left: the rest go to the oldest, below
+        if equal == 0 or remaining[i] > equal:  # the rest go to the oldest, below
             break
-        share = min(remaining[i], equal)
-        shares[i] = share
-        left -= share
+        shares[i] = remaining[i]
+        left -= remaining[i]
     for i in range(len(remaining)):
         if left <= 0:
             break
@@ -318,8 +322,9 @@ class MicroBatcher:
                 return
             start = time.perf_counter()
             try:
-                if len(pieces) == 1 and pieces[0][2] == pieces[0][0].agents:
-                    raster, state = pieces[0][0].raster, pieces[0][0].state
+                if len(pieces) == 1:  # one request's agents, whole or a chunk: a view of its arrays, no copy
+                    job, a, n = pieces[0]
+                    raster, state = job.raster[a:a + n], job.state[a:a + n]
                 else:
                     raster = np.concatenate([j.raster[a:a + n] for j, a, n in pieces], axis=0)
                     state = np.concatenate([j.state[a:a + n] for j, a, n in pieces], axis=0)

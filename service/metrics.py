@@ -52,17 +52,38 @@ class _Registry(prom.CollectorRegistry):
             yield family
 
 
-class Counter:
+class _Series:
+    """The series of a labelled metric by label values, kept after the first lookup: ``labels()`` takes the metric's
+    lock and checks the names on every call, a few µs per record on the request path. Counters and histograms never
+    drop a series, so a kept one stays the metric's own."""
+
+    _metric: Any
+
+    def _init_series(self) -> None:
+        self._series: dict[tuple[tuple[str, str], ...], Any] = {}
+
+    def _child(self, labels: dict[str, str]) -> Any:
+        if not labels:
+            return self._metric
+        key = tuple(labels.items())
+        series = self._series.get(key)
+        if series is None:  # unknown or missing names raise here, and nothing is kept
+            series = self._series[key] = self._metric.labels(**labels)
+        return series
+
+
+class Counter(_Series):
     def __init__(self, registry: prom.CollectorRegistry, name: str, help_text: str,
                  labelnames: Sequence[str] = ()) -> None:
         self._metric = prom.Counter(PREFIX + name, help_text, labelnames, registry=registry)
+        self._init_series()
 
     def inc(self, amount: float = 1.0, **labels: str) -> None:
-        (self._metric.labels(**labels) if labels else self._metric).inc(amount)
+        self._child(labels).inc(amount)
 
     def child(self, **labels: str) -> Any:
         """The series of ``labels``, to keep and update without the label lookup (hot paths)."""
-        return self._metric.labels(**labels)
+        return self._child(labels)
 
 
 class Gauge:
@@ -88,18 +109,19 @@ class Gauge:
         (self._metric.labels(**labels) if labels else self._metric).dec(amount)
 
 
-class Histogram:
+class Histogram(_Series):
     def __init__(self, registry: prom.CollectorRegistry, name: str, help_text: str, buckets: Iterable[float],
                  labelnames: Sequence[str] = ()) -> None:
         self._metric = prom.Histogram(PREFIX + name, help_text, labelnames, registry=registry,
                                       buckets=sorted(float(b) for b in buckets))
+        self._init_series()
 
     def observe(self, value: float, **labels: str) -> None:
-        (self._metric.labels(**labels) if labels else self._metric).observe(value)
+        self._child(labels).observe(value)
 
     def child(self, **labels: str) -> Any:
         """The series of ``labels``, to keep and update without the label lookup (hot paths)."""
-        return self._metric.labels(**labels)
+        return self._child(labels)
 
 
 class ServiceMetrics:

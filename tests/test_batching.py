@@ -97,7 +97,10 @@ def test_fair_shares() -> None:
     from service.batching import fair_shares
 
     assert fair_shares([256, 1], 64) == [63, 1]  # the small request rides along whole
-    assert fair_shares([256, 256, 256, 1], 64) == [21, 21, 21, 1]
+    assert fair_shares([256, 256, 256, 1], 64) == [63, 0, 0, 1]  # large ones in arrival order, not evenly
+    assert fair_shares([32, 32], 16) == [16, 0]
+    assert fair_shares([1000, 30, 2], 64) == [32, 30, 2]  # requests within an equal share ride along whole
+    assert fair_shares([40, 30], 64) == [34, 30]  # from the smallest need up: the 30 fits an equal share (32)
     assert fair_shares([10, 2, 3], 64) == [10, 2, 3]
     assert fair_shares([5] * 20, 8) == [5, 3] + [0] * 18  # more requests than places: the oldest first
     assert fair_shares([], 8) == []
@@ -133,6 +136,38 @@ def test_small_request_is_not_starved_by_a_large_one() -> None:
         asyncio.run(main())
         assert finished == ["small", "big"]
         assert max(model.calls) <= 16 and sum(model.calls) == 257, model.calls
+    finally:
+        b.stop()
+
+
+def test_large_requests_are_answered_in_arrival_order() -> None:
+    """Two 32-agent requests queued together over 16-agent calls: the first one's agents fill the first two calls and
+    the second one's the last two (split evenly, both would wait for all four calls and then prepare their next
+    requests at the same time while the model waits)."""
+    model = FakeModel(delay_s=0.01)
+    seen: list[list[int]] = []
+    inner = model.__call__
+
+    def recording(raster: np.ndarray, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        seen.append(raster[:, 0, 0, 0].tolist())
+        return inner(raster, state)
+
+    b = MicroBatcher(recording, max_batch=16, max_wait_s=0.05, max_queue_agents=512)
+    b.start()
+
+    async def main() -> None:
+        tickets = [b.admit(32), b.admit(32)]  # both admitted first: the worker waits for both to be queued
+
+        async def one(k: int) -> None:
+            ids = [100 * k + i for i in range(32)]
+            out = await b.infer(tickets[k], *_arrays(ids))
+            assert out.trajectories[:, 0, 0, 0].tolist() == ids
+
+        await asyncio.gather(one(0), one(1))
+
+    try:
+        asyncio.run(main())
+        assert seen == [list(range(16)), list(range(16, 32)), list(range(100, 116)), list(range(116, 132))]
     finally:
         b.stop()
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from service.metrics import CONTENT_TYPE, ServiceMetrics
@@ -133,3 +134,22 @@ def test_instances_do_not_share_state() -> None:
     assert 'mmp_shed_requests_total{reason="queue_full"} 1' in a.render()
     ready_b = next(f for f in text_string_to_metric_families(text_b) if f.name == "mmp_ready")
     assert [s.value for s in ready_b.samples] == [0]
+
+
+def test_kept_series_count_with_their_labels_and_bad_labels_still_raise() -> None:
+    m = ServiceMetrics()
+    for status in ("200", "422", "200"):  # the series are kept after the first lookup, per label values
+        m.requests.inc(route="/predict", method="POST", status=status)
+    m.stage.observe(0.001, stage="validate")
+    m.stage.observe(0.003, stage="validate")
+    samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
+               for f in text_string_to_metric_families(m.render()) for s in f.samples}
+    assert samples[("mmp_http_requests_total", (("method", "POST"), ("route", "/predict"), ("status", "200")))] == 2
+    assert samples[("mmp_http_requests_total", (("method", "POST"), ("route", "/predict"), ("status", "422")))] == 1
+    assert samples[("mmp_stage_duration_seconds_count", (("stage", "validate"),))] == 2
+    assert m.stage.child(stage="validate") is m.stage.child(stage="validate")
+    for _ in range(2):  # a wrong name raises every time: nothing is kept for it
+        with pytest.raises(ValueError):
+            m.stage.observe(0.001, stag="validate")
+        with pytest.raises(ValueError):
+            m.requests.inc(route="/predict")
