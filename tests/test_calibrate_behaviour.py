@@ -55,8 +55,11 @@ def test_defaults_draw_nothing_new() -> None:
         assert 0.5 <= b.a_use <= 0.7 and 1.0 <= b.sweep <= 2.0
 
 
-def test_gentler_pickups_accelerate_less(restore_driving) -> None:  # type: ignore[no-untyped-def]
-    base = calibrate({}, n_sites=2, workers=1)
+def test_gentler_pickups_accelerate_less(restore_driving, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    base = calibrate({}, n_sites=2, workers=1, save_samples=tmp_path / "samples.npz")
+    saved = np.load(tmp_path / "samples.npz")  # the samples the figures came from, for a closer look
+    assert len(saved["near_junction"]) == len(saved["history"]) >= base["samples"]
+    assert saved["future"].shape[0] == saved["history"].shape[0] and saved["near_junction"].any()
     gentle = calibrate({"classes": {"pickup": {"accel_use": [0.3, 0.35]}}}, n_sites=2, workers=1)
     for res in (base, gentle):
         assert res["samples"] > 100 and {"ekf_ade_m", "junction_pickup_ctrv_ade_m"} <= set(res["checks"])

@@ -273,3 +273,33 @@ def test_open_road_hesitations_follow_p_open_slow() -> None:
     slow = f1 <= base.hesitate[1] + 1e-12
     assert slow.mean() > 0.9  # every stretch after the first is a hesitation
     assert f1[slow].min() >= base.hesitate[0] - 1e-12
+
+
+def _straight_pass_min_speeds(cols: dict[str, np.ndarray]) -> np.ndarray:
+    """Per track that drives straight through the Y site's junction (from 40 m south of it to 40 m north, or back,
+    within 30 m of the south–north axis), its lowest speed there, m/s."""
+    out = []
+    for rows in _tracks(cols):
+        x, y, v = cols["x"][rows], cols["y"][rows], cols["speed"][rows]
+        s = np.flatnonzero(np.abs(y) < 40.0)
+        if not len(s):
+            continue
+        a, b = s[0], s[-1]
+        if a > 0 and b + 1 < len(y) and np.sign(y[a - 1]) != np.sign(y[b + 1]) and (np.abs(x[a:b + 1]) < 30.0).all():
+            out.append(float(v[a:b + 1].min()))
+    return np.array(out)
+
+
+def test_straight_junction_passes_follow_their_knobs(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``straight_stop_factor`` and ``straight_moods``: at 0 / False a pickup passing a junction straight through
+    neither stops, yields nor hesitates there; at their defaults some passes stop (calibration knobs, issue 12)."""
+    site = make_site("Y")
+    base = VEHICLE_CLASSES["pickup"]
+    lowest = {}
+    for knobs in ({}, {"straight_stop_factor": 0.0, "straight_moods": False}):
+        monkeypatch.setitem(driving.VEHICLE_CLASSES, "pickup", dataclasses.replace(base, **knobs))
+        cols = simulate_site(site, seed=3, duration_s=600.0, n_vehicles=120, class_mix={"pickup": 1.0})
+        lowest[bool(knobs)] = _straight_pass_min_speeds(cols)
+    assert len(lowest[False]) >= 8 and len(lowest[True]) >= 8
+    assert (lowest[False] < 1.0).sum() >= 2  # the defaults: stops and yields at a straight pass, too
+    assert lowest[True].min() > 4.0  # the pass is driven at about cruising pace (× 0.8–1.0)

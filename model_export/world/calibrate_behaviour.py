@@ -81,9 +81,14 @@ def _site(args: tuple[str, int, float, int, dict[str, Any], str]) -> tuple[str, 
     return sid, raw.arrays, cols
 
 
+#: The sample arrays ``--save-samples`` keeps, with ``near_junction`` (the predictability figures' junction mask).
+SAVED_ARRAYS = ("history", "history_len", "future", "vehicle", "degraded", "pose")
+
+
 def calibrate(overrides: dict[str, Any], n_sites: int = 100, seed: int = CALIBRATION_SEED, workers: int = 2,
-              duration_s: float = 40.0, n_vehicles: int = 10) -> dict[str, Any]:
-    """Figures of the module docstring for ``n_sites`` sites of world ``seed`` under ``overrides``."""
+              duration_s: float = 40.0, n_vehicles: int = 10, save_samples: Path | None = None) -> dict[str, Any]:
+    """Figures of the module docstring for ``n_sites`` sites of world ``seed`` under ``overrides``; with
+    ``save_samples``, the samples' :data:`SAVED_ARRAYS` and junction mask go to that ``.npz`` (for a closer look)."""
     from model_export.generate import site_ids
     from model_export.world.calibration import calibration_table
     from model_export.world.predictability import figures, junction_mask
@@ -100,8 +105,11 @@ def calibrate(overrides: dict[str, Any], n_sites: int = 100, seed: int = CALIBRA
         maps = load_maps_dir(Path(folder))
     arrays = {k: np.concatenate([a[k] for _, a, _ in res]) for k in res[0][1]}
     site_of = np.concatenate([np.full(len(a["t"]), sid) for sid, a, _ in res])
-    out: dict[str, Any] = {"sites": n_sites, "seed": seed, "overrides": overrides,
-                           **figures(arrays, junction_mask(arrays["pose"], site_of, maps))}
+    near = junction_mask(arrays["pose"], site_of, maps)
+    if save_samples is not None:
+        saved: dict[str, Any] = {"near_junction": near, **{k: arrays[k] for k in SAVED_ARRAYS}}
+        np.savez_compressed(save_samples, **saved)
+    out: dict[str, Any] = {"sites": n_sites, "seed": seed, "overrides": overrides, **figures(arrays, near)}
     tracks = {k: np.concatenate([c[k] for _, _, c in res]) for k in res[0][2]}
     out["pickup_kinematics"] = {r.key: {"generated": [round(v, 3) for v in r.generated], "reference": r.reference,
                                         "within": r.ok}
@@ -116,13 +124,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=CALIBRATION_SEED, help="world seed (the default dataset is seed 0)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--set", default="{}", help="overrides, JSON (see above)")
+    ap.add_argument("--save-samples", type=Path, default=None, metavar="NPZ",
+                    help="also write the samples (history, future, vehicle, degraded, pose) and their junction mask")
     args = ap.parse_args(argv)
     try:
         overrides = json.loads(args.set)
         apply_overrides(overrides)
     except (json.JSONDecodeError, ValueError, TypeError) as e:
         ap.error(f"--set {args.set!r}: {e}")
-    print(json.dumps(calibrate(overrides, args.sites, args.seed, args.workers), indent=1))
+    print(json.dumps(calibrate(overrides, args.sites, args.seed, args.workers, save_samples=args.save_samples),
+                     indent=1))
     return 0
 
 

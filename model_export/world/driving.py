@@ -81,6 +81,10 @@ class VehicleClass:
     lane_drift_m: tuple[float, float] = (0.15, 0.45)
     #: their wavelength along the road, m
     drift_wavelength_m: tuple[float, float] = (120.0, 400.0)
+    #: a junction passed straight through (turn ≤ 25°): its stop and yield chances × this (1: as at a turn)
+    straight_stop_factor: float = 1.0
+    #: whether a junction passed straight through is a place for :class:`Moods` (hesitating, creeping, stopping)
+    straight_moods: bool = True
 
 
 VEHICLE_CLASSES: dict[str, VehicleClass] = {
@@ -525,14 +529,17 @@ def _build_plan(
                     h_in = tangents(tr[:3], eps=_TANGENT_EPS)[0]
                     h_out = tangents(tr[-3:], eps=_TANGENT_EPS)[-1]
                     turn = abs(math.atan2(h_in[0] * h_out[1] - h_in[1] * h_out[0], float(np.dot(h_in, h_out))))
+                    f = 1.0
                     if turn > math.radians(25) or node.kind == "roundabout":
                         tp.cap[:] = drv.v_turn
                     else:
                         tp.cap[:] = drv.v_des * float(rng.uniform(0.8, 1.0))
+                        f = drv.cls.straight_stop_factor
+                        tp.decision = drv.cls.straight_moods
                     u = rng.random()
-                    if u < drv.p_stop:
+                    if u < f * drv.p_stop:
                         tp.stops.append((0, float(rng.uniform(0.5, 4.0))))
-                    elif u < drv.p_stop + drv.p_yield:
+                    elif u < f * (drv.p_stop + drv.p_yield):
                         tp.cap[: max(1, len(tp.cap) // 3)] = min(drv.v_turn, 2.0)
                 pieces.append(tp)
                 total += len(tr) * _DS_M
