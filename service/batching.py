@@ -18,9 +18,9 @@ adds no latency and a busy one forms large batches.
 
 Fair batching: no call carries more than ``max_batch`` agents. A request larger than that is split into
 chunks over several calls (its agents are still answered together, when the last chunk is done), and each
-call gives its ``max_batch`` places first to the small queued requests, whole, then to the oldest
-(:func:`fair_shares`): a small request waiting behind a large one rides in the very next call instead of
-waiting for all of it, and large requests are answered in arrival order.
+call gives its ``max_batch`` places first to the small queued requests, whole, then to the oldest of the others
+and the smallest remaining needs (:func:`fair_shares`): a small request waiting behind a large one rides in the
+very next call instead of waiting for all of it, and like-sized large requests are answered in arrival order.
 
 Bounded queue: agents admitted but not yet running (being prepared or queued) may not exceed
 ``max_queue_agents``; :meth:`admit` refuses beyond that with ``Unavailable("queue_full")``. ``backlog`` (optional)
@@ -91,30 +91,42 @@ class _Job:
 
 
 def fair_shares(remaining: list[int], capacity: int) -> list[int]:
-    """Split ``capacity`` places among requests needing ``remaining`` agents (queue order): the small requests ride
-    along whole, then the oldest requests take what is left, in arrival order.
+    """Split ``capacity`` places among requests needing ``remaining`` agents (queue order).
 
-    From the smallest need up, a request that needs no more than an equal share of the places still left gets all it
-    needs; the places left then go to the oldest requests first. Every share is at most what its request needs.
-    Large requests are not split evenly between them: requests of like size then finished together and prepared
-    their next ones together while onnxruntime waited (the 32-agent bench: onnxruntime busy 80 % of the time against
-    98 % in arrival order, docs/model.md, Benchmarks).
+    1. From the smallest need up, a request that needs no more than an equal share of the places still left gets
+       all it needs: a small request rides along whole in the next call.
+    2. Of the others, the oldest gets at least an equal share of what is left (at least one place): no request
+       waits for ever.
+    3. What is still left goes to the smallest remaining needs first, the oldest first among equal ones.
+
+    Every share is at most what its request needs. Like-sized large requests are so answered in arrival order, not
+    split evenly: split evenly, they finished together and were then prepared together while onnxruntime waited
+    (the 32-agent bench: onnxruntime busy 80 % of the time against 98 %, docs/model.md, Benchmarks).
     """
-    shares = [0] * len(remaining)
+    n = len(remaining)
+    shares = [0] * n
     left = capacity
-    order = sorted(range(len(remaining)), key=lambda i: (remaining[i], i))
-    for k, i in enumerate(order):
-        equal = left // (len(order) - k)
-        if equal == 0 or remaining[i] > equal:  # the rest go to the oldest, below
+    order = sorted(range(n), key=lambda i: (remaining[i], i))
+    k = 0
+    while k < n:
+        i = order[k]
+        equal = left // (n - k)
+        if equal == 0 or remaining[i] > equal:
             break
         shares[i] = remaining[i]
         left -= remaining[i]
-    for i in range(len(remaining)):
-        if left <= 0:
-            break
-        extra = min(remaining[i] - shares[i], left)
-        shares[i] += extra
-        left -= extra
+        k += 1
+    rest = order[k:]
+    if rest and left > 0:
+        head = min(rest)  # the oldest of the large ones
+        shares[head] = min(remaining[head], max(1, left // len(rest)))
+        left -= shares[head]
+        for i in sorted(rest, key=lambda i: (remaining[i] - shares[i], i)):
+            if left <= 0:
+                break
+            extra = min(remaining[i] - shares[i], left)
+            shares[i] += extra
+            left -= extra
     return shares
 
 

@@ -65,8 +65,8 @@ class Settings(BaseSettings):
     # ---- micro-batching and load shedding
     max_batch_agents: int = Field(
         default=16, ge=1, le=4096,
-        description="Most agents in one onnxruntime call; larger requests are split over several calls (in arrival "
-        "order), and the small requests queued beside them ride along whole in the next one. 16 costs the default model the same per agent as 32 or 64 on a "
+        description="Most agents in one onnxruntime call; larger requests are split over several calls, and the "
+        "small requests queued beside them ride along whole in the next one. 16 costs the default model the same per agent as 32 or 64 on a "
         "CPU and keeps a 1-agent request's wait behind large ones to about one such call.",
     )
     max_wait_ms: float = Field(

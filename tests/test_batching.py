@@ -101,12 +101,21 @@ def test_fair_shares() -> None:
     assert fair_shares([32, 32], 16) == [16, 0]
     assert fair_shares([1000, 30, 2], 64) == [32, 30, 2]  # requests within an equal share ride along whole
     assert fair_shares([40, 30], 64) == [34, 30]  # from the smallest need up: the 30 fits an equal share (32)
+    # mid-size requests beside an old large one: the oldest keeps an equal share, the smaller needs go first
+    assert fair_shares([1000, 8, 8], 16) == [5, 8, 3]
+    assert fair_shares([16, 32, 32], 16) == [16, 0, 0]  # a partly answered request finishes first
     assert fair_shares([10, 2, 3], 64) == [10, 2, 3]
     assert fair_shares([5] * 20, 8) == [5, 3] + [0] * 18  # more requests than places: the oldest first
     assert fair_shares([], 8) == []
     for remaining in ([7, 1, 300], [64, 64], [1] * 70, [3, 200, 5, 9]):
         shares = fair_shares(remaining, 64)
         assert sum(shares) == min(64, sum(remaining)) and all(0 <= s <= r for s, r in zip(shares, remaining))
+    rng = np.random.default_rng(0)
+    for _ in range(2000):  # no request waits for ever: the oldest always gets places
+        remaining = rng.choice([1, 2, 5, 8, 16, 32, 100, 256], size=int(rng.integers(1, 9))).tolist()
+        capacity = int(rng.choice([1, 4, 16, 64]))
+        shares = fair_shares(remaining, capacity)
+        assert sum(shares) == min(capacity, sum(remaining)) and shares[0] > 0, (remaining, capacity, shares)
 
 
 def test_small_request_is_not_starved_by_a_large_one() -> None:
