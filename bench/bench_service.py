@@ -180,12 +180,28 @@ class RawClient:
         self.sock.close()
 
 
+def thread_cpu_s(pid: int) -> dict[str, float] | None:
+    """CPU seconds (user + system) per thread of process ``pid`` from ``/proc`` (None where there is no ``/proc``)."""
+    base = Path(f"/proc/{pid}/task")
+    if not base.is_dir():
+        return None
+    hz = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for task in base.iterdir():
+        try:
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError):  # the thread ended meanwhile
+            continue
+        out[task.name] = (int(fields[11]) + int(fields[12])) / hz  # utime, stime
+    return out
+
+
 def _advanced(agent: dict[str, Any], dt_s: float) -> dict[str, Any]:
     return {**agent, "history": [{**s, "t": s["t"] + dt_s} for s in agent["history"]]}
 
 
 def client(url: str, maps: Path, seconds: float, connections: int, requests: str,
-           advance_s: float = 0.5) -> dict[str, Any]:
+           advance_s: float = 0.5, server_pid: int = -1) -> dict[str, Any]:
     import httpx
 
     site_id, agents = workload(maps, requests)
@@ -294,14 +310,22 @@ def client(url: str, maps: Path, seconds: float, connections: int, requests: str
             c.close()
 
     threads = [threading.Thread(target=hammer, args=(k,)) for k in range(connections)]
+    server0 = thread_cpu_s(server_pid) if server_pid > 0 else None
     t0, cpu0 = time.perf_counter(), time.process_time()
     for t in threads:
         t.start()
     for t in threads:
         t.join()
     dt, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    server1 = thread_cpu_s(server_pid) if server_pid > 0 else None
     res["saturation"] = {"connections": connections, "agents_s": sum(counts) / dt, "non_200": sum(errors),
                          "client_cpu_share": cpu / dt}
+    if server0 is not None and server1 is not None:
+        # per server thread, the share of the phase it was on a CPU; the busiest is the batcher's, which makes every
+        # onnxruntime call with one intra-op thread (how much of the time the model was kept busy)
+        shares = sorted(((v - server0.get(k, 0.0)) / dt for k, v in server1.items()), reverse=True)
+        res["saturation"]["server_thread_cpu_shares"] = [round(x, 3) for x in shares[:4]]
+        res["saturation"]["server_cpu_share"] = round(sum(shares), 3)
     return res
 
 
@@ -329,12 +353,13 @@ def main() -> int:
                     help="fresh server starts (default 3; the one with the median 1-agent p50 is reported): on this VM "
                          "a server process now and then runs every stage ~15 %% slower for its whole life")
     ap.add_argument("--client", help=argparse.SUPPRESS)
+    ap.add_argument("--server-pid", type=int, default=-1, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.client:
         if args.client_cpu >= 0 and hasattr(os, "sched_setaffinity"):
             os.sched_setaffinity(0, {args.client_cpu})
         print(json.dumps(client(args.client, args.maps, args.seconds, args.connections, args.requests,
-                                args.advance_s)))
+                                args.advance_s, args.server_pid)))
         return 0
     if not args.model.is_file():
         print(f"error: model file not found: {args.model}", file=sys.stderr)
@@ -370,6 +395,10 @@ def main() -> int:
     sat = svc["saturation"]
     print(f"service throughput at saturation ({sat['connections']} connections x 32 agents): {sat['agents_s']:.0f} agents/s"
           f" (non-200: {sat['non_200']}; the client process used {sat['client_cpu_share']:.2f} of a CPU)")
+    if "server_thread_cpu_shares" in sat:
+        print(f"  server threads on a CPU at saturation (share of the phase, busiest first; the first is the batcher's, "
+              f"whose onnxruntime calls run on it): {', '.join(f'{x:.2f}' for x in sat['server_thread_cpu_shares'])}; "
+              f"all threads {sat['server_cpu_share']:.2f} CPUs")
     print(f"throughput ratio service / bare batch-32: {ratio:.2f}  (target >= 0.8: {'met' if ratio >= 0.8 else 'NOT met'})")
     print(f"1-agent p50 - bare batch-1: {gap:.2f} ms  (target <= 2 ms: {'met' if gap <= 2.0 else 'NOT met'})")
     if args.starts > 1:
@@ -409,7 +438,7 @@ def run_service(args: argparse.Namespace) -> dict[str, Any] | None:
         out = subprocess.run(
             [sys.executable, __file__, "--client", url, "--maps", str(args.maps), "--seconds", str(args.seconds),
              "--connections", str(args.connections), "--requests", args.requests, "--client-cpu", str(args.client_cpu),
-             "--advance-s", str(args.advance_s)],
+             "--advance-s", str(args.advance_s), "--server-pid", str(server.pid)],
             check=True, capture_output=True, text=True, timeout=20 * args.seconds + 120,
         )
         result: dict[str, Any] = json.loads(out.stdout)
