@@ -152,6 +152,12 @@ class RawClient:
         self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self.buf = b""
 
+    @classmethod
+    def for_url(cls, url: str) -> "RawClient":
+        """A client of ``http://host:port``."""
+        host, port = url.removeprefix("http://").split(":")
+        return cls(host, int(port))
+
     def request_bytes(self, path: str, body: bytes) -> bytes:
         head = (f"POST {path} HTTP/1.1\r\nHost: {self.host}\r\nContent-Type: application/json\r\n"
                 f"Content-Length: {len(body)}\r\n\r\n")
@@ -180,19 +186,23 @@ class RawClient:
         self.sock.close()
 
 
+def stat_cpu_s(stat: Path) -> float:
+    """CPU seconds (user + system) from a ``/proc/<pid>/stat`` or ``/proc/<pid>/task/<tid>/stat`` file."""
+    fields = stat.read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+
+
 def thread_cpu_s(pid: int) -> dict[str, float] | None:
-    """CPU seconds (user + system) per thread of process ``pid`` from ``/proc`` (None where there is no ``/proc``)."""
+    """CPU seconds per thread of process ``pid`` from ``/proc`` (None where there is no ``/proc``)."""
     base = Path(f"/proc/{pid}/task")
     if not base.is_dir():
         return None
-    hz = os.sysconf("SC_CLK_TCK")
     out: dict[str, float] = {}
     for task in base.iterdir():
         try:
-            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+            out[task.name] = stat_cpu_s(task / "stat")
         except (FileNotFoundError, ProcessLookupError):  # the thread ended meanwhile
             continue
-        out[task.name] = (int(fields[11]) + int(fields[12])) / hz  # utime, stime
     return out
 
 
@@ -236,8 +246,7 @@ def client(url: str, maps: Path, seconds: float, connections: int, requests: str
         return lat
 
     def sequential_raw(bodies: list[bytes], max_n: int) -> list[float]:
-        host, port = url.removeprefix("http://").split(":")
-        c = RawClient(host, int(port))
+        c = RawClient.for_url(url)
         raws = [c.request_bytes("/predict", b) for b in bodies]
         try:
             warm = min(len(raws), len(agents))
@@ -296,8 +305,7 @@ def client(url: str, maps: Path, seconds: float, connections: int, requests: str
     def hammer(k: int) -> None:
         # the raw client, as for the latencies: httpx's per-request Python (building the request, reading a 32-agent
         # answer through h11) ran on the same 2 cores as the server and took CPU the service would otherwise have
-        host, port = url.removeprefix("http://").split(":")
-        c = RawClient(host, int(port))
+        c = RawClient.for_url(url)
         raw = c.request_bytes("/predict", b32)
         try:
             while time.perf_counter() < stop and counts[k] < 100_000:

@@ -41,8 +41,10 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO / "bench"))
 
 import httpx  # noqa: E402
+from bench_service import stat_cpu_s  # noqa: E402
 from service_helpers import DEMO_MAP, body, free_port, road_agent  # noqa: E402
 
 JSON_CT = {"content-type": "application/json"}
@@ -65,8 +67,7 @@ def proc_status(pid: int, key: str) -> float:
 
 
 def cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return stat_cpu_s(Path(f"/proc/{pid}/stat"))
 
 
 class Server:
