@@ -33,7 +33,7 @@ from service.raster import DEFAULT_PRESET
 DEFAULT_SITES = 300
 DEFAULT_DURATION_S = 40.0
 DEFAULT_DEGRADED_SHARE = 0.3  # the share of histories degraded as fleet feeds send them (model_export/data/feeds.py)
-GENERATOR_VERSION = "4"  # 3: sub-pixel rasters (cpu96v2), windowed derivatives, 30 % degraded feeds; 4: plans without cusps, no orbiting a point out of reach
+GENERATOR_VERSION = "5"  # 3: sub-pixel rasters (cpu96v2), windowed derivatives, 30 % degraded feeds; 4: plans without cusps, no orbiting a point out of reach; 5: pickups pass straight-through junctions without stops, yields or moods
 
 
 def site_ids(n: int, seed: int) -> list[tuple[str, int]]:

@@ -291,15 +291,18 @@ def _straight_pass_min_speeds(cols: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def test_straight_junction_passes_follow_their_knobs(monkeypatch: pytest.MonkeyPatch) -> None:
-    """``straight_stop_factor`` and ``straight_moods``: at 0 / False a pickup passing a junction straight through
-    neither stops, yields nor hesitates there; at their defaults some passes stop (calibration knobs, issue 12)."""
+    """``straight_stop_factor`` and ``straight_moods``: at 0 / False (the pickups' defaults) a pickup passing a
+    junction straight through neither stops, yields nor hesitates there; at 1 / True (the other classes' defaults)
+    some passes stop, as at a turn (calibration knobs, issue 12)."""
     site = make_site("Y")
     base = VEHICLE_CLASSES["pickup"]
+    assert (base.straight_stop_factor, base.straight_moods) == (0.0, False)
     lowest = {}
-    for knobs in ({}, {"straight_stop_factor": 0.0, "straight_moods": False}):
+    for free, knobs in ((False, {"straight_stop_factor": 1.0, "straight_moods": True}),
+                        (True, {"straight_stop_factor": 0.0, "straight_moods": False})):
         monkeypatch.setitem(driving.VEHICLE_CLASSES, "pickup", dataclasses.replace(base, **knobs))
         cols = simulate_site(site, seed=3, duration_s=600.0, n_vehicles=120, class_mix={"pickup": 1.0})
-        lowest[bool(knobs)] = _straight_pass_min_speeds(cols)
+        lowest[free] = _straight_pass_min_speeds(cols)
     assert len(lowest[False]) >= 8 and len(lowest[True]) >= 8
-    assert (lowest[False] < 1.0).sum() >= 2  # the defaults: stops and yields at a straight pass, too
+    assert (lowest[False] < 1.0).sum() >= 2  # stops and yields at a straight pass, too
     assert lowest[True].min() > 4.0  # the pass is driven at about cruising pace (× 0.8–1.0)

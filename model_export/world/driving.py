@@ -91,6 +91,8 @@ VEHICLE_CLASSES: dict[str, VehicleClass] = {
     "pickup": VehicleClass(
         "pickup", (4.5, 5.8), (1.9, 2.05), 6.0, (7.5, 10.8), (2.3, 5.6),
         (0.9, 1.5), (1.1, 1.7), (0.6, 0.85), (0.6, 1.2),
+        # a pickup drives a junction it passes straight through at its pace (reports/behaviour_calibration.md, K3)
+        straight_stop_factor=0.0, straight_moods=False,
     ),
     "dump_truck": VehicleClass(
         "dump_truck", (9.0, 9.0), (4.0, 4.0), 12.0, (6.0, 9.0), (2.0, 4.5),
