@@ -57,9 +57,8 @@ class _Series:
     lock and checks the names on every call, a few µs per record on the request path. Counters and histograms never
     drop a series, so a kept one stays the metric's own."""
 
-    _metric: Any
-
-    def _init_series(self) -> None:
+    def __init__(self, metric: Any) -> None:
+        self._metric = metric
         self._series: dict[tuple[tuple[str, str], ...], Any] = {}
 
     def _child(self, labels: dict[str, str]) -> Any:
@@ -75,8 +74,7 @@ class _Series:
 class Counter(_Series):
     def __init__(self, registry: prom.CollectorRegistry, name: str, help_text: str,
                  labelnames: Sequence[str] = ()) -> None:
-        self._metric = prom.Counter(PREFIX + name, help_text, labelnames, registry=registry)
-        self._init_series()
+        super().__init__(prom.Counter(PREFIX + name, help_text, labelnames, registry=registry))
 
     def inc(self, amount: float = 1.0, **labels: str) -> None:
         self._child(labels).inc(amount)
@@ -112,9 +110,8 @@ class Gauge:
 class Histogram(_Series):
     def __init__(self, registry: prom.CollectorRegistry, name: str, help_text: str, buckets: Iterable[float],
                  labelnames: Sequence[str] = ()) -> None:
-        self._metric = prom.Histogram(PREFIX + name, help_text, labelnames, registry=registry,
-                                      buckets=sorted(float(b) for b in buckets))
-        self._init_series()
+        super().__init__(prom.Histogram(PREFIX + name, help_text, labelnames, registry=registry,
+                                        buckets=sorted(float(b) for b in buckets)))
 
     def observe(self, value: float, **labels: str) -> None:
         self._child(labels).observe(value)
