@@ -9,6 +9,9 @@ the circle. Missing accel / yaw rate are derived by finite differences.
 The agent frame's origin (the *anchor*) is the newest position as reported, or, for a raster spec that asks for
 it, the dead-reckoned one (:func:`anchored`): every history position carried forward to the newest time by the
 history's own speeds and headings, then averaged, which takes most GNSS noise out of a fleet feed's newest fix.
+``dead_reckoned`` averages the states on the model grid (its 2.5 s); ``dead_reckoned_8s`` averages every reported
+state of the last 8 s instead (:data:`RAW_ANCHOR_WINDOWS_S`, computed by :func:`resample` from the raw states), which
+roughly doubles the independent fixes of a 1 Hz feed.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import numpy as np
 import numpy.typing as npt
@@ -26,9 +29,12 @@ from service.geometry import wrap_angle
 MAX_SPEED_MPS = 60.0
 DEFAULT_MAX_GAP_S = 2.0
 FIELDS = ("t", "x", "y", "heading", "speed", "accel", "yaw_rate")
-#: Where the agent frame is centred: the newest reported position, or the dead-reckoned mean (:func:`anchored`).
-Anchor = Literal["newest", "dead_reckoned"]
+#: Where the agent frame is centred: the newest reported position, or the dead-reckoned mean (:func:`anchored`) of the
+#: grid states or of the reported states of a trailing window.
+Anchor = Literal["newest", "dead_reckoned", "dead_reckoned_8s"]
 ANCHORS: tuple[str, ...] = get_args(Anchor)
+#: Anchors averaged over the reported states themselves: anchor → trailing window in seconds before the newest state.
+RAW_ANCHOR_WINDOWS_S: dict[str, float] = {"dead_reckoned_8s": 8.0}
 
 
 class HistoryError(ValueError):
@@ -57,8 +63,13 @@ class ResampledHistory:
     speed: npt.NDArray[np.float64]
     accel: npt.NDArray[np.float64]
     yaw_rate: npt.NDArray[np.float64]
-    #: What the newest ``x``/``y`` are: "newest" = as reported (resampled), "dead_reckoned" = :func:`anchored`'s.
+    #: What the newest ``x``/``y`` are: "newest" = as reported (resampled), else the :func:`anchored` anchor's.
     anchor: str = "newest"
+    #: For a raw-window anchor (:data:`RAW_ANCHOR_WINDOWS_S`): which one :func:`resample` computed, its (x_m, y_m)
+    #: and the newest reported state's weight in it (1 / states averaged). None when not computed.
+    reckoned_anchor: str | None = None
+    reckoned_xy: tuple[float, float] | None = None
+    reckoned_newest_weight: float = 1.0
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -234,11 +245,14 @@ def resample(
     step_s: float = 0.5,
     max_gap_s: float = DEFAULT_MAX_GAP_S,
     checked: bool = False,
+    anchor: str = "newest",
 ) -> ResampledHistory:
     """Validate (unless ``checked``: :func:`plausible_many` passed it), then resample onto ``t_newest − K·step_s`` for K = steps−1 … 0 (only K within the history).
 
     NaN in ``accel`` / ``yaw_rate`` (or ``None``) is filled from the raw states: the slope of speed / unwrapped
-    heading over the trailing ``DERIVE_WINDOW_S`` (:func:`_derive`).
+    heading over the trailing ``DERIVE_WINDOW_S`` (:func:`_derive`). For a raw-window ``anchor``
+    (:data:`RAW_ANCHOR_WINDOWS_S`) the dead-reckoned position of the reported states in its window is computed here,
+    where they still are (:func:`dead_reckoned_raw`), for :func:`anchored` to use; the history itself is unchanged.
     """
     if steps < 1 or not (step_s > 0 and math.isfinite(step_s)):
         raise ValueError(f"steps={steps!r} and step_s={step_s!r} must be ≥ 1 and > 0")
@@ -265,6 +279,12 @@ def resample(
     grid[0] = max(grid[0], tt[0])
     interp = lambda v: np.interp(grid, tt, v)  # noqa: E731
     heading_grid = wrap_angle(interp(hh))
+    reckoned: dict[str, object] = {}
+    if anchor in RAW_ANCHOR_WINDOWS_S:
+        rx, ry, n_used = dead_reckoned_raw(tt, xx, yy, hh, ss, RAW_ANCHOR_WINDOWS_S[anchor])
+        reckoned = {"reckoned_anchor": anchor, "reckoned_xy": (rx, ry), "reckoned_newest_weight": 1.0 / n_used}
+    elif anchor not in ANCHORS:
+        raise ValueError(f"anchor {anchor!r} is not one of {ANCHORS}")
     return ResampledHistory(
         t=grid,
         x=interp(xx),
@@ -273,7 +293,30 @@ def resample(
         speed=interp(ss),
         accel=interp(aa),
         yaw_rate=interp(ww),
+        **reckoned,  # type: ignore[arg-type]
     )
+
+
+def dead_reckoned_raw(t: npt.NDArray[np.float64], x: npt.NDArray[np.float64], y: npt.NDArray[np.float64],
+                      heading: npt.NDArray[np.float64], speed: npt.NDArray[np.float64], window_s: float
+                      ) -> tuple[float, float, int]:
+    """(x_m, y_m, states used): the newest time's position from the reported states of the trailing ``window_s``
+    (oldest first, heading unwrapped): each carried forward to the newest time by the reported speeds and headings
+    (trapezoid between consecutive states), then averaged. As :func:`dead_reckoned_position` does on the grid, but
+    every independent fix counts once: a 1 Hz feed's last 8 s give about 8 of them, its 2.5-s grid about 3. A
+    systematic speed error of b % moves the estimate along the path by about b % of the distance driven in half the
+    window."""
+    first = int(np.searchsorted(t, t[-1] - window_s - 1e-9, side="left"))
+    tw, xw, yw = t[first:], x[first:], y[first:]
+    vx, vy = speed[first:] * np.cos(heading[first:]), speed[first:] * np.sin(heading[first:])
+    n = int(tw.shape[0])
+    if n == 1:
+        return float(xw[0]), float(yw[0]), 1
+    dt = np.diff(tw)
+    step_x, step_y = 0.5 * (vx[:-1] + vx[1:]) * dt, 0.5 * (vy[:-1] + vy[1:]) * dt
+    carried_x = np.concatenate([np.cumsum(step_x[::-1])[::-1], [0.0]])  # state i → newest
+    carried_y = np.concatenate([np.cumsum(step_y[::-1])[::-1], [0.0]])
+    return float((xw + carried_x).mean()), float((yw + carried_y).mean()), n
 
 
 def dead_reckoned_position(h: ResampledHistory) -> tuple[float, float]:
@@ -302,20 +345,29 @@ def dead_reckoned_position(h: ResampledHistory) -> tuple[float, float]:
 def anchored(h: ResampledHistory, anchor: str) -> ResampledHistory:
     """``h`` with its newest position moved to the ``anchor`` (:data:`ANCHORS`); headings, speeds and the older
     states are kept. Idempotent: a history already anchored so comes back as it is. ``ValueError`` for an unknown
-    anchor or for re-anchoring a history anchored otherwise."""
+    anchor, for re-anchoring a history anchored otherwise, or for a raw-window anchor that :func:`resample` was
+    not asked for (``resample(..., anchor=...)``: the reported states are gone by now)."""
     if anchor not in ANCHORS:
         raise ValueError(f"anchor {anchor!r} is not one of {ANCHORS}")
     if h.anchor == anchor:
         return h
     if h.anchor != "newest":
         raise ValueError(f"the history is already anchored {h.anchor!r}; it cannot be re-anchored {anchor!r}")
-    x_m, y_m = dead_reckoned_position(h)
+    if anchor in RAW_ANCHOR_WINDOWS_S:
+        if h.reckoned_anchor != anchor or h.reckoned_xy is None:
+            raise ValueError(f"anchor {anchor!r} needs the reported states: resample the history with "
+                             f"anchor={anchor!r} (it was resampled for {h.reckoned_anchor!r})")
+        x_m, y_m = h.reckoned_xy
+    else:
+        x_m, y_m = dead_reckoned_position(h)
     x, y = h.x.copy(), h.y.copy()
     x[-1], y[-1] = x_m, y_m
-    return ResampledHistory(h.t, x, y, h.heading, h.speed, h.accel, h.yaw_rate, anchor=anchor)
+    return ResampledHistory(h.t, x, y, h.heading, h.speed, h.accel, h.yaw_rate, anchor=anchor,
+                            reckoned_anchor=h.reckoned_anchor, reckoned_xy=h.reckoned_xy,
+                            reckoned_newest_weight=h.reckoned_newest_weight)
 
 
-def resample_states(states: Sequence[dict[str, float | None]], **kwargs: float | int) -> ResampledHistory:
+def resample_states(states: Sequence[dict[str, float | None]], **kwargs: Any) -> ResampledHistory:
     """Convenience: resample a list of dicts with keys of :data:`FIELDS` (accel/yaw_rate optional)."""
     if not states:
         raise HistoryError(None, None, "is empty: at least one state is needed")

@@ -24,8 +24,8 @@ Two versions of the drawing (``RasterSpec.version``, part of the model file):
   centred on the pixel and aligned with the box (separable, closed form).
 
 The anchor (``RasterSpec.anchor``, part of the model file too): the image is centred on the newest reported
-position, or (presets ``*v3``) on the dead-reckoned one (:func:`service.history.anchored`), where the newest box is
-drawn as well. Every mode starts there, so the service and the sample builder take the agent frame's origin from
+position, or (presets ``*v3``, ``*v4``) on the dead-reckoned one (:func:`service.history.anchored`: of the grid
+states, or ``*v4`` of every reported state of the last 8 s), where the newest box is drawn as well. Every mode starts there, so the service and the sample builder take the agent frame's origin from
 the same function.
 """
 
@@ -66,9 +66,9 @@ class RasterSpec(BaseModel):
     anchor: Anchor = Field(
         default="newest",
         description="The agent frame's origin (raster centre, start of every mode): 'newest' = the newest reported "
-                    "position; 'dead_reckoned' = every history position carried forward to the newest time by the "
-                    "history's speeds and headings, averaged (service.history.anchored). Heading is the newest "
-                    "reported either way.")
+                    "position; 'dead_reckoned' = every history grid position carried forward to the newest time by "
+                    "the history's speeds and headings, averaged (service.history.anchored); 'dead_reckoned_8s' = "
+                    "the same over every reported state of the last 8 s. Heading is the newest reported either way.")
 
     @model_validator(mode="after")
     def _agent_inside(self) -> "RasterSpec":
@@ -129,8 +129,10 @@ PRESETS: dict[str, RasterSpec] = {
     "paperv3": _preset("paperv3", 1200, 0.1, version=2, anchor="dead_reckoned"),
     "cpu96v3": _preset("cpu96v3", 96, 1.0, version=2, anchor="dead_reckoned"),
     "cpu128v3": _preset("cpu128v3", 128, 0.75, version=2, anchor="dead_reckoned"),
+    # version 4: version 2 centred on the dead-reckoned mean of the reported states of the last 8 s
+    "cpu96v4": _preset("cpu96v4", 96, 1.0, version=2, anchor="dead_reckoned_8s"),
 }
-DEFAULT_PRESET = "cpu96v3"
+DEFAULT_PRESET = "cpu96v4"
 
 
 def get_preset(name: str) -> RasterSpec:

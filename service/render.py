@@ -208,7 +208,8 @@ def _synth_history(x: float, y: float, heading: float, speed: float, spec: Raste
     t = -back
     xs = x - speed * back * math.cos(heading)
     ys = y - speed * back * math.sin(heading)
-    return resample(t, xs, ys, np.full(n, heading), np.full(n, speed), steps=n, step_s=spec.history_step_s)
+    return resample(t, xs, ys, np.full(n, heading), np.full(n, speed), steps=n, step_s=spec.history_step_s,
+                    anchor=spec.anchor)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -232,7 +233,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         length, width = args.length_m, args.width_m
         if args.history:
             agent = json.loads(Path(args.history).read_text())
-            hist = resample_states(agent["history"], steps=spec.history_steps, step_s=spec.history_step_s)
+            hist = resample_states(agent["history"], steps=spec.history_steps, step_s=spec.history_step_s,
+                                      anchor=spec.anchor)
             length = float(agent.get("length_m", length))
             width = float(agent.get("width_m", width))
         elif args.x is not None and args.y is not None:

@@ -132,7 +132,9 @@ class Agent(BaseModel):
     history: list[State] = Field(
         min_length=1,
         description="Recent states, oldest first, at any rate (resampled to the model's grid); times strictly increasing, "
-        "gaps at most MMP_MAX_HISTORY_GAP_S (default 2 s), at most MMP_MAX_HISTORY_STATES states (default 1000), else 422.",
+        "gaps at most MMP_MAX_HISTORY_GAP_S (default 2 s), at most MMP_MAX_HISTORY_STATES states (default 1000), else 422. "
+        "A model whose raster anchor averages the last 8 s of states (GET /v1/model: raster_spec.anchor "
+        "'dead_reckoned_8s', the shipped one) starts its modes closer to the truth from 8 s of a noisy feed than from less.",
     )
 
 

@@ -20,7 +20,7 @@ from model_export.world.tracks_io import write_tracks
 from service.geometry import site_to_agent_batch
 from service.history import ResampledHistory, anchored, dead_reckoned_position, resample
 from service.intake import intake, parse_request
-from service.maps import load_site_map
+from service.maps import load_maps_dir, load_site_map
 from service.raster import RasterSpec, get_preset, rasterize
 from tests.conftest import map_doc, write_map
 
@@ -189,3 +189,106 @@ def test_baseline_figures_do_not_depend_on_the_anchor(tmp_path: Path) -> None:
     a, b = figures(old, near), figures(new, near)
     for key in ("ekf_ade_m", "ekf_fde_m", "cv_ade_m"):
         assert b[key] == pytest.approx(a[key], abs=1e-4), key
+
+
+V4 = get_preset("cpu96v4")
+
+
+def _feed(n_s: float, rate_hz: float, noise_m: float, rng: np.random.Generator, yaw_rate: float = 0.1,
+          v_mps: float = 8.0) -> tuple[np.ndarray, ...]:
+    """``n_s`` seconds of a constant-speed turn reported at ``rate_hz`` with white position noise: (t, x, y, heading,
+    speed) as reported, and the true newest (x, y)."""
+    t = np.arange(0.0, n_s + 1e-9, 1.0 / rate_hz)
+    heading = 0.3 + yaw_rate * t
+    x = v_mps / yaw_rate * (np.sin(heading) - math.sin(0.3))
+    y = -v_mps / yaw_rate * (np.cos(heading) - math.cos(0.3))
+    truth = np.array([x[-1], y[-1]])
+    return t, x + rng.normal(0, noise_m, len(t)), y + rng.normal(0, noise_m, len(t)), heading, np.full(len(t), v_mps), truth
+
+
+def test_raw_window_anchor_averages_every_reported_state_of_its_window() -> None:
+    from service.history import RAW_ANCHOR_WINDOWS_S, dead_reckoned_raw
+
+    assert RAW_ANCHOR_WINDOWS_S["dead_reckoned_8s"] == 8.0 and V4.anchor == "dead_reckoned_8s"
+    rng = np.random.default_rng(4)
+    t, x, y, hd, sp, truth = _feed(20.0, 10.0, 0.0, rng)
+    rx, ry, n = dead_reckoned_raw(t, x, y, hd, sp, 8.0)  # clean 10 Hz: the newest position, 81 states averaged
+    assert n == 81 and math.dist((rx, ry), truth) < 0.01
+    err_grid, err_raw = [], []
+    for _ in range(300):  # a 1 Hz feed with 1 m noise per axis: about 9 fixes in 8 s against about 3 on the grid
+        t, x, y, hd, sp, truth = _feed(12.0, 1.0, 1.0, rng)
+        h = resample(t, x, y, hd, sp, steps=6, step_s=0.5, anchor="dead_reckoned_8s")
+        assert h.reckoned_anchor == "dead_reckoned_8s" and h.reckoned_newest_weight == pytest.approx(1 / 9)
+        err_raw.append(math.dist(anchored(h, "dead_reckoned_8s").newest_pose[:2], truth))
+        err_grid.append(math.dist(anchored(h, "dead_reckoned").newest_pose[:2], truth))
+        # the grid and the rest of the history do not depend on the anchor asked for
+        np.testing.assert_array_equal(h.x, resample(t, x, y, hd, sp, steps=6, step_s=0.5).x)
+    assert np.mean(err_raw) < 0.75 * np.mean(err_grid)
+    assert np.mean(err_raw) == pytest.approx(1.2533 / 3, rel=0.15)  # σ√(π/2)/√9
+
+
+def test_raw_window_anchor_needs_the_reported_states() -> None:
+    t, x, y, hd, sp, _ = _feed(10.0, 2.0, 0.0, np.random.default_rng(5))
+    plain = resample(t, x, y, hd, sp)
+    with pytest.raises(ValueError, match="resample the history with anchor='dead_reckoned_8s'"):
+        anchored(plain, "dead_reckoned_8s")
+    with pytest.raises(ValueError, match="'centroid' is not one of"):
+        resample(t, x, y, hd, sp, anchor="centroid")
+    a = anchored(resample(t, x, y, hd, sp, anchor="dead_reckoned_8s"), "dead_reckoned_8s")
+    assert anchored(a, "dead_reckoned_8s") is a
+    with pytest.raises(ValueError, match="re-anchored 'dead_reckoned'"):
+        anchored(a, "dead_reckoned")
+
+
+def test_intake_and_samples_take_the_raw_window_anchor(tmp_path: Path) -> None:
+    site = load_site_map(Path(REPO) / "maps" / "demo-pit.geojson")
+    rng = np.random.default_rng(6)
+    n = 10  # 1 Hz over 9 s, 1 m noise, along the demo road
+    xs, ys = -380.0 + 8.0 * np.arange(n) + rng.normal(0, 1, n), -5.0 + rng.normal(0, 1, n)
+    hist = [{"t": float(i), "x": float(xs[i]), "y": float(ys[i]), "heading": 0.0, "speed": 8.0} for i in range(n)]
+    req = parse_request(json.dumps({"site_id": "demo-pit", "agents": [{"agent_id": "a", "history": hist}]}).encode())
+    kw = dict(max_history_states=100, max_gap_s=2.0, bounds_margin_m=50.0)
+    v3, v4 = intake(req, site, V3, **kw), intake(req, site, V4, **kw)  # type: ignore[arg-type]
+    from service.history import dead_reckoned_raw
+
+    want = dead_reckoned_raw(*(np.array([s[k] for s in hist], float) for k in ("t", "x", "y", "heading", "speed")), 8.0)
+    assert v4.poses[0, :2] == pytest.approx(want[:2]) and want[2] == 9
+    assert abs(v4.poses[0, 0] - v3.poses[0, 0]) > 1e-3  # 9 fixes averaged, not the grid's
+    # the sample builder: clean samples keep their newest position, degraded ones average 8 s of feed
+    data = _dataset(tmp_path / "d", share=0.5)
+    recut(data, "cpu96v4", progress=False)
+    sites = load_maps_dir(data / "maps")
+    for split in ("train", "test"):
+        new = SampleSet.load(data / "samples" / "cpu96v4", split)
+        src = SampleSet.load(data / "samples" / "cpu96v2", split)
+        assert new.spec == V4 and len(new) == len(src)
+        deg = new.arrays["degraded"].astype(bool)
+        assert deg.any() and (~deg).any()
+        np.testing.assert_array_equal(new.arrays["history"][~deg], src.arrays["history"][~deg])
+        w = new.arrays["anchor_weight"]
+        full = new.arrays["t"] >= 8.0  # tracks start at t = 0: 8 s of track before the sample
+        np.testing.assert_allclose(w[~deg & full], 1 / 81, rtol=1e-6)  # the 10 Hz states of 8 s
+        assert np.all((w > 0) & (w <= 1)) and w[deg & full].mean() > 2 / 81  # a feed has fewer
+        np.testing.assert_allclose(site_to_agent_batch(new.arrays["future_site"], new.arrays["pose"]),
+                                   new.arrays["future"], atol=1e-3)
+        # the rasters are centred on the stored anchor: drawn again from the stored history and pose, the same image
+        for i in range(0, len(new), max(1, len(new) // 5)):
+            h = sample_history(new.arrays, i, "dead_reckoned_8s")
+            site = sites[new.meta["sites"][split][int(new.arrays["site"][i])]]
+            np.testing.assert_array_equal(rasterize(site, h, (9.0, 4.0), V4), new.rasters[i])
+
+
+def test_perturbation_moves_the_raw_window_anchor_by_the_newest_states_share(tmp_path: Path) -> None:
+    from model_export.evaluation.stability import perturbed
+
+    data = _dataset(tmp_path / "d", share=0.5)
+    recut(data, "cpu96v4", progress=False)
+    ds = SampleSet.load(data / "samples" / "cpu96v4", "test")
+    sites = load_maps_dir(data / "maps")
+    idx = np.arange(min(len(ds), 12), dtype=np.int64)
+    dxy = np.tile([0.01, -0.02], (len(idx), 1))
+    moved = perturbed(ds, sites, list(ds.meta["sites"]["test"]), idx, dxy, 0.0)
+    w = ds.arrays["anchor_weight"][idx].astype(np.float64)[:, None]
+    np.testing.assert_allclose(moved.arrays["pose"][:, :2] - ds.arrays["pose"][idx, :2], w * dxy, atol=1e-9)
+    unmoved = perturbed(ds, sites, list(ds.meta["sites"]["test"]), idx, np.zeros_like(dxy), 0.0)
+    np.testing.assert_array_equal(unmoved.rasters, np.asarray(ds.rasters[idx]))  # drawn again: the same images

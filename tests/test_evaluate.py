@@ -114,6 +114,12 @@ def test_feed_classes_share_windows_and_degrade(tdata: Path) -> None:
     truth = v3["clean_2hz"].arrays["history"][:, -1, 1:3]
     off3 = np.hypot(*(v3["fleet"].arrays["pose"][:, :2] - truth).T)
     assert np.median(off3) < 0.8 * np.median(off)
+    # cpu96v4 averages every fix of the last 8 s instead of the 2.5-s grid's: closer still
+    v4 = feed_class_sets(cols, sites, ["tee"], get_preset("cpu96v4"), classes=["clean_2hz", "fleet"],
+                         workdir=tdata / "feeds4")
+    assert len(v4["fleet"]) == len(v3["fleet"])
+    off4 = np.hypot(*(v4["fleet"].arrays["pose"][:, :2] - v4["clean_2hz"].arrays["history"][:, -1, 1:3]).T)
+    assert np.mean(off4) < 0.9 * np.mean(off3)
 
 
 def test_evaluate_writes_every_section(tdata: Path, tmp_path: Path) -> None:

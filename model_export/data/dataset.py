@@ -42,7 +42,7 @@ import numpy.typing as npt
 from model_export.data.feeds import FeedMix, degrade
 from model_export.data.samples import MANOEUVRES, SPLITS, VEHICLE_TYPES
 from service.geometry import site_to_agent
-from service.history import HistoryError, anchored, resample
+from service.history import RAW_ANCHOR_WINDOWS_S, HistoryError, anchored, resample
 from service.maps import SiteMap, load_maps_dir
 from service.raster import DEFAULT_PRESET, RasterSpec, get_preset, rasterize
 
@@ -76,6 +76,14 @@ class ExtractConfig:
     #: The agent frame's origin of each sample (``pose``, the frame of ``future``): the raster spec's anchor
     #: (:data:`service.history.ANCHORS`); :func:`build_samples` takes it from the preset.
     anchor: str = "newest"
+
+
+def lookback_s(cfg: ExtractConfig, degraded: bool) -> float:
+    """How much track before a sample's time its history reads, s: the history grid's span, one update period more
+    for a degraded feed (a sparse feed's oldest update must precede the grid), or the anchor's window of reported
+    states where that is longer (:data:`service.history.RAW_ANCHOR_WINDOWS_S`)."""
+    span = (cfg.history_steps - 1) * cfg.step_s + (FEED_EXTRA_S if degraded else 0.0)
+    return max(span, RAW_ANCHOR_WINDOWS_S.get(cfg.anchor, 0.0))
 
 
 @dataclass
@@ -147,10 +155,10 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
     """Cut samples from tracks columns (site frame). Rows need not be sorted."""
     cfg = cfg or ExtractConfig()
     k, h_steps, step = cfg.history_steps, cfg.horizon_steps, cfg.step_s
-    hist_span = (k - 1) * step
     out: dict[str, list[Any]] = {key: [] for key in (
         "state", "history", "history_len", "pose", "future", "future_site", "track_id", "t", "vehicle",
-        "length_m", "width_m", "manoeuvre", "degraded")}
+        "length_m", "width_m", "manoeuvre", "degraded", "anchor_weight")}
+    hist_span = (k - 1) * step
     site_ids: list[str] = []
     skipped: Counter[str] = Counter()
     vt_index = {v: i for i, v in enumerate(VEHICLE_TYPES)}
@@ -170,7 +178,8 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
         length, width = float(cols["length"][idx[0]]), float(cols["width"][idx[0]])
         site_id = str(np.asarray(cols["site_id"])[idx[0]])
         track_id = int(np.asarray(cols["track_id"])[idx[0]])
-        feed_rng = np.random.default_rng([cfg.feed_seed, zlib.crc32(site_id.encode()), track_id & 0x7FFFFFFF])
+        feed_key = [cfg.feed_seed, zlib.crc32(site_id.encode()), track_id & 0x7FFFFFFF]
+        feed_rng = np.random.default_rng(feed_key)
         t_end = t[-1] - h_steps * step
         # sample times on a stride grid from the track's first state
         n_s = int(math.floor((t_end - t[0]) / cfg.stride_s + 1e-6)) + 1 if t_end >= t[0] else 0
@@ -182,7 +191,7 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
             ts = t[i_new]
             if ts > t_end + 1e-9:
                 break
-            i_old = int(np.searchsorted(t, ts - hist_span - 1e-6))
+            i_old = int(np.searchsorted(t, ts - lookback_s(cfg, False) - 1e-6))
             sl = slice(i_old, i_new + 1)
             hist_cols = (t[sl], x[sl], y[sl], hd[sl], sp[sl], ac[sl], yr[sl])
             degraded = cfg.feeds.share > 0 and feed_rng.random() < cfg.feeds.share
@@ -190,8 +199,14 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
                 wide = slice(int(np.searchsorted(t, ts - hist_span - FEED_EXTRA_S - 1e-6)), i_new + 1)
                 hist_cols = degrade(t[wide], x[wide], y[wide], hd[wide], sp[wide], ac[wide], yr[wide], feed_rng,
                                     cfg.feeds, max_gap_s=cfg.max_gap_s)
+                if lookback_s(cfg, True) > hist_span + FEED_EXTRA_S:
+                    # an anchor that averages more reported track gets its feed drawn over that track, from a
+                    # generator of its own: the draws above stay, so every window is degraded or not as before
+                    wide = slice(int(np.searchsorted(t, ts - lookback_s(cfg, True) - 1e-6)), i_new + 1)
+                    hist_cols = degrade(t[wide], x[wide], y[wide], hd[wide], sp[wide], ac[wide], yr[wide],
+                                        np.random.default_rng([*feed_key, j]), cfg.feeds, max_gap_s=cfg.max_gap_s)
             try:
-                rh = resample(*hist_cols, steps=k, step_s=step, max_gap_s=cfg.max_gap_s)
+                rh = resample(*hist_cols, steps=k, step_s=step, max_gap_s=cfg.max_gap_s, anchor=cfg.anchor)
             except HistoryError:
                 skipped["bad_history"] += 1
                 continue
@@ -205,6 +220,9 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
             fx, fy = np.interp(ft, t, x), np.interp(ft, t, y)
             fsp = np.interp(ft, t, sp)
             pose = anchored(rh, cfg.anchor).newest_pose  # the stored history stays as reported (the baselines')
+            # how much the newest reported position counts in that origin (the stability figures move it)
+            weight = (1.0 if cfg.anchor == "newest" else
+                      rh.reckoned_newest_weight if cfg.anchor in RAW_ANCHOR_WINDOWS_S else 1.0 / len(rh))
             fut_site = np.stack([fx, fy], axis=1)
             fut_agent = site_to_agent(fut_site, pose[:2], pose[2])
             hist = np.full((k, 7), np.nan, dtype=np.float32)
@@ -224,11 +242,12 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
             out["width_m"].append(width)
             out["manoeuvre"].append(MANOEUVRES.index(classify_manoeuvre(fut_agent, fsp)))
             out["degraded"].append(degraded)
+            out["anchor_weight"].append(weight)
             site_ids.append(site_id)
     dtypes = {"state": np.float32, "history": np.float32, "history_len": np.int16, "pose": np.float64,
               "future": np.float32, "future_site": np.float64, "track_id": np.int32, "t": np.float64,
               "vehicle": np.int8, "length_m": np.float32, "width_m": np.float32, "manoeuvre": np.int8,
-              "degraded": np.bool_}
+              "degraded": np.bool_, "anchor_weight": np.float32}
     shapes = {"state": (0, 3), "history": (0, k, 7), "pose": (0, 3), "future": (0, h_steps, 2), "future_site": (0, h_steps, 2)}
     arrays: dict[str, npt.NDArray[Any]] = {}
     for key, vals in out.items():
@@ -303,9 +322,8 @@ def split_by_time(raw: RawSamples, cols: dict[str, npt.NDArray[Any]], cfg: Extra
         times[(str(np.asarray(cols["site_id"])[idx[0]]), int(np.asarray(cols["track_id"])[idx[0]]))] = t_all[idx]
     a = raw.arrays
     n = len(raw)
-    hist_span = (cfg.history_steps - 1) * cfg.step_s
     degraded = a["degraded"].astype(bool) if "degraded" in a else np.zeros(n, dtype=bool)
-    first = a["t"] - hist_span - np.where(degraded, FEED_EXTRA_S, 0.0)
+    first = a["t"] - np.where(degraded, lookback_s(cfg, True), lookback_s(cfg, False))
     last = a["t"] + cfg.horizon_steps * cfg.step_s
     part = np.full(n, -1, dtype=np.int64)
     for i in range(n):
@@ -349,15 +367,22 @@ def _site_style(sm: SiteMap) -> str:
     return str(site.get("style", "road")) if isinstance(site, dict) else "road"
 
 
-def sample_history(arrays: dict[str, npt.NDArray[Any]], i: int) -> "ResampledHistory":
+def sample_history(arrays: dict[str, npt.NDArray[Any]], i: int, anchor: str = "newest") -> "ResampledHistory":
     """Sample ``i``'s history on the model grid (site frame, times relative to the newest state) from the
-    samples arrays, as the rasterizer takes it."""
+    samples arrays, as the rasterizer takes it. For a raw-window ``anchor`` (the samples' own,
+    :data:`service.history.RAW_ANCHOR_WINDOWS_S`) the anchor computed when the sample was cut (its ``pose``) comes
+    with it, since the reported states it was averaged from are not stored."""
     from service.history import ResampledHistory
 
     hl = int(arrays["history_len"][i])
     rows = arrays["history"][i, -hl:].astype(np.float64)
     t, x, y, heading, speed, accel, yaw_rate = (rows[:, c].copy() for c in range(7))
-    return ResampledHistory(t, x, y, heading, speed, accel, yaw_rate)
+    if anchor not in RAW_ANCHOR_WINDOWS_S:
+        return ResampledHistory(t, x, y, heading, speed, accel, yaw_rate)
+    weight = float(arrays["anchor_weight"][i]) if "anchor_weight" in arrays else 1.0 / hl
+    return ResampledHistory(t, x, y, heading, speed, accel, yaw_rate, reckoned_anchor=anchor,
+                            reckoned_xy=(float(arrays["pose"][i, 0]), float(arrays["pose"][i, 1])),
+                            reckoned_newest_weight=weight)
 
 
 def render_split(
@@ -381,7 +406,7 @@ def render_split(
         it = tqdm(it, desc=f"rasterize {raster_path.stem}", unit="sample", mininterval=1.0)
     a = raw.arrays
     for i in it:
-        rh = sample_history(a, i)
+        rh = sample_history(a, i, raw.anchor)
         rasterize(sites[raw.site_ids[i]], rh, (float(a["length_m"][i]), float(a["width_m"][i])), spec, out=mm[i])
     mm.flush()
     del mm

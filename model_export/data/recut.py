@@ -7,7 +7,8 @@ split: this reads them from the existing samples (``meta.json``: seed, stride, s
 (the degraded-feed share), writes ``samples/<new preset>/`` beside the old one and adds it to the manifest.
 
 The samples must come out the same apart from their frame: same windows, same degraded feeds, same histories as
-reported. That is checked against the source preset, and a mismatch (different settings than the source was cut
+reported (for a preset whose anchor reads more track, ``*v4``, the degraded feeds are drawn over that longer track,
+so their histories are new and only the clean ones are compared). That is checked against the source preset, and a mismatch (different settings than the source was cut
 with) is an error, not a new dataset.
 
     python -m model_export.data.recut --data data/default --preset cpu96v3
@@ -19,12 +20,13 @@ import argparse
 import json
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from model_export.data.dataset import ExtractConfig, extract_samples, write_samples
+from model_export.data.dataset import ExtractConfig, extract_samples, lookback_s, write_samples
 from model_export.data.feeds import FeedMix
 from model_export.data.samples import SPLITS
 from service.maps import load_maps_dir
@@ -32,6 +34,9 @@ from service.raster import get_preset
 
 #: Arrays that do not depend on the frame: they must agree with the source preset's exactly.
 SAME_ARRAYS = ("track_id", "t", "vehicle", "degraded", "history", "history_len", "state", "future_site")
+#: Of those, the ones a degraded feed sets: compared on the clean samples alone when the new preset's anchor reads
+#: more track than the source's (:func:`model_export.data.dataset.lookback_s`), so its feeds are drawn anew.
+FEED_ARRAYS = ("history", "history_len", "state")
 
 
 def recut(data: Path, preset: str, source_preset: str | None = None, progress: bool = True) -> dict[str, Any]:
@@ -69,10 +74,23 @@ def recut(data: Path, preset: str, source_preset: str | None = None, progress: b
                          dataset_hash=src_meta.get("dataset_hash", ""), progress=progress, site_names=names,
                          extra_meta={"cut_again_from": src})
     new_dir = data / "samples" / preset
+    src_cfg = replace(cfg, anchor=str(src_spec.get("anchor", "newest")))
+    # an anchor averaging more reported track draws each degraded feed over that longer track: its noise differs
+    wider = any(lookback_s(cfg, d) != lookback_s(src_cfg, d) for d in (False, True))
     for split in SPLITS:
         with np.load(src_dir / f"{split}.npz") as old, np.load(new_dir / f"{split}.npz") as new:
+            clean = ~old["degraded"].astype(bool) if wider and "degraded" in old else None
             for key in SAME_ARRAYS:
-                if key in old and not np.array_equal(old[key], new[key], equal_nan=old[key].dtype.kind == "f"):
+                if key not in old:
+                    continue
+                a, b = old[key], new[key]
+                exact = True
+                if clean is not None and key in FEED_ARRAYS and len(a) == len(b):
+                    # interpolated from a longer stretch of the same states: equal to rounding (1e-14)
+                    a, b, exact = a[clean], b[clean], a.dtype.kind != "f"
+                same = (np.array_equal(a, b, equal_nan=a.dtype.kind == "f") if exact
+                        else np.allclose(a, b, rtol=0.0, atol=1e-6, equal_nan=True))
+                if not same:
                     raise ValueError(f"{split}: {key} differs from samples/{src}: the source was cut with other "
                                      f"settings (degraded share {share}?); {new_dir} is not a re-cut of it")
     manifest.setdefault("samples", {})[preset] = f"samples/{preset}"

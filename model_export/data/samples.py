@@ -28,6 +28,9 @@ evaluation. One folder per raster preset: ``DATA/samples/<preset>/``, holding fo
   length_m       float32 (N,)     vehicle length
   width_m        float32 (N,)     vehicle width
   manoeuvre      int8 (N,)        index into ``meta.json``'s ``manoeuvres``
+  degraded       bool (N,)        whether the history was degraded as a fleet feed sends it
+  anchor_weight  float32 (N,)     the newest reported position's weight in ``pose`` (1 as reported,
+                                  1 / states averaged when dead-reckoned); absent in older sets
   ============== ================ ===========================================================
 
 * ``<split>_raster.u8`` — a raw ``uint8`` memory-mappable array of shape (N, S, S, 3), RGB,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -26,7 +27,7 @@ import numpy.typing as npt
 from model_export.data.dataset import sample_history
 from model_export.data.samples import SampleSet
 from service.geometry import agent_to_site_batch
-from service.history import anchored
+from service.history import RAW_ANCHOR_WINDOWS_S, anchored
 from service.maps import SiteMap
 from service.raster import rasterize
 
@@ -51,11 +52,18 @@ def perturbed(ds: SampleSet, sites: dict[str, SiteMap], site_names: list[str], i
     s = ds.spec.size_px
     rasters = np.empty((len(idx), s, s, 3), dtype=np.uint8)
     pose = np.asarray(ds.arrays["pose"][idx], dtype=np.float64).copy()
+    raw_window = ds.spec.anchor in RAW_ANCHOR_WINDOWS_S
     for k, i in enumerate(idx):
         h = sample_history(ds.arrays, int(i))
         h.x[-1] += dxy_m[k, 0]
         h.y[-1] += dxy_m[k, 1]
         h.heading[-1] = math.remainder(h.heading[-1] + dheading_rad, 2 * math.pi)
+        if raw_window:
+            # the reported states the origin averaged are not stored: it moves by the newest one's share of the
+            # move; the turn's effect on the states carried forward (under 3 mm for 1 mrad) is left out
+            h = replace(h, reckoned_anchor=ds.spec.anchor, reckoned_xy=(
+                float(pose[k, 0] + ds.arrays["anchor_weight"][i] * dxy_m[k, 0]),
+                float(pose[k, 1] + ds.arrays["anchor_weight"][i] * dxy_m[k, 1])))
         site = sites[site_names[int(ds.arrays["site"][i])]]
         rasterize(site, h, (float(ds.arrays["length_m"][i]), float(ds.arrays["width_m"][i])), ds.spec, out=rasters[k])
         pose[k] = anchored(h, ds.spec.anchor).newest_pose  # the frame the raster is drawn in
