@@ -246,6 +246,7 @@ def resample(
     max_gap_s: float = DEFAULT_MAX_GAP_S,
     checked: bool = False,
     anchor: str = "newest",
+    reckoned: tuple[float, float, int] | None = None,
 ) -> ResampledHistory:
     """Validate (unless ``checked``: :func:`plausible_many` passed it), then resample onto ``t_newest − K·step_s`` for K = steps−1 … 0 (only K within the history).
 
@@ -253,6 +254,8 @@ def resample(
     heading over the trailing ``DERIVE_WINDOW_S`` (:func:`_derive`). For a raw-window ``anchor``
     (:data:`RAW_ANCHOR_WINDOWS_S`) the dead-reckoned position of the reported states in its window is computed here,
     where they still are (:func:`dead_reckoned_raw`), for :func:`anchored` to use; the history itself is unchanged.
+    ``reckoned`` gives that (x_m, y_m, states used) when the caller computed it already, for many histories at once
+    (:func:`dead_reckoned_many`).
     """
     if steps < 1 or not (step_s > 0 and math.isfinite(step_s)):
         raise ValueError(f"steps={steps!r} and step_s={step_s!r} must be ≥ 1 and > 0")
@@ -279,10 +282,10 @@ def resample(
     grid[0] = max(grid[0], tt[0])
     interp = lambda v: np.interp(grid, tt, v)  # noqa: E731
     heading_grid = wrap_angle(interp(hh))
-    reckoned: dict[str, object] = {}
+    origin: dict[str, object] = {}
     if anchor in RAW_ANCHOR_WINDOWS_S:
-        rx, ry, n_used = dead_reckoned_raw(tt, xx, yy, hh, ss, RAW_ANCHOR_WINDOWS_S[anchor])
-        reckoned = {"reckoned_anchor": anchor, "reckoned_xy": (rx, ry), "reckoned_newest_weight": 1.0 / n_used}
+        rx, ry, n_used = reckoned or dead_reckoned_raw(tt, xx, yy, hh, ss, RAW_ANCHOR_WINDOWS_S[anchor])
+        origin = {"reckoned_anchor": anchor, "reckoned_xy": (rx, ry), "reckoned_newest_weight": 1.0 / n_used}
     elif anchor not in ANCHORS:
         raise ValueError(f"anchor {anchor!r} is not one of {ANCHORS}")
     return ResampledHistory(
@@ -293,7 +296,7 @@ def resample(
         speed=interp(ss),
         accel=interp(aa),
         yaw_rate=interp(ww),
-        **reckoned,  # type: ignore[arg-type]
+        **origin,  # type: ignore[arg-type]
     )
 
 
@@ -301,22 +304,55 @@ def dead_reckoned_raw(t: npt.NDArray[np.float64], x: npt.NDArray[np.float64], y:
                       heading: npt.NDArray[np.float64], speed: npt.NDArray[np.float64], window_s: float
                       ) -> tuple[float, float, int]:
     """(x_m, y_m, states used): the newest time's position from the reported states of the trailing ``window_s``
-    (oldest first, heading unwrapped): each carried forward to the newest time by the reported speeds and headings
-    (trapezoid between consecutive states), then averaged. As :func:`dead_reckoned_position` does on the grid, but
-    every independent fix counts once: a 1 Hz feed's last 8 s give about 8 of them, its 2.5-s grid about 3. A
-    systematic speed error of b % moves the estimate along the path by about b % of the distance driven in half the
-    window."""
-    first = int(np.searchsorted(t, t[-1] - window_s - 1e-9, side="left"))
-    tw, xw, yw = t[first:], x[first:], y[first:]
-    vx, vy = speed[first:] * np.cos(heading[first:]), speed[first:] * np.sin(heading[first:])
-    n = int(tw.shape[0])
+    (oldest first): each carried forward to the newest time by the reported speeds and headings (trapezoid between
+    consecutive states), then averaged. As :func:`dead_reckoned_position` does on the grid, but every independent
+    fix counts once: a 1 Hz feed's last 8 s give about 8 of them, its 2.5-s grid about 3. A systematic speed error of
+    b % moves the estimate along the path by about b % of the distance driven in half the window. One history of
+    :func:`dead_reckoned_many` (the same sums, for one history in fewer numpy calls)."""
+    oldest = float(t[-1]) - window_s - 1e-9
+    first = 0 if float(t[0]) >= oldest else int(np.searchsorted(t, oldest, side="left"))
+    n = int(t.shape[0]) - first
     if n == 1:
-        return float(xw[0]), float(yw[0]), 1
-    dt = np.diff(tw)
-    step_x, step_y = 0.5 * (vx[:-1] + vx[1:]) * dt, 0.5 * (vy[:-1] + vy[1:]) * dt
-    carried_x = np.concatenate([np.cumsum(step_x[::-1])[::-1], [0.0]])  # state i → newest
-    carried_y = np.concatenate([np.cumsum(step_y[::-1])[::-1], [0.0]])
-    return float((xw + carried_x).mean()), float((yw + carried_y).mean()), n
+        return float(x[-1]), float(y[-1]), 1
+    kdt = np.arange(1.0, n) * np.diff(t[first:])  # (k + 1)·dt_k
+    w = np.zeros(n)
+    w[:-1] = kdt
+    w[1:] += kdt
+    carried = complex((speed[first:] * np.exp(1j * heading[first:])) @ w) / (2 * n)
+    return float(x[first:].sum()) / n + carried.real, float(y[first:].sum()) / n + carried.imag, n
+
+
+def dead_reckoned_many(histories: Sequence[tuple[npt.NDArray[np.float64], ...]], window_s: float
+                       ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+    """:func:`dead_reckoned_raw` of every history ``(t, x, y, heading, speed)`` (each non-empty, times increasing)
+    in one pass over their concatenation (a request's agents at once): (x_m, y_m, states used), one entry each.
+
+    A history's states 0 … n−1 in the window: state i is carried over the steps i … n−2, so step k (trapezoid
+    (v_k + v_{k+1})·dt_k / 2) counts for the k + 1 states 0 … k, and the mean carried displacement is
+    Σ_j v_j·(j·dt_{j−1} + (j+1)·dt_j) / (2n), velocities as complex numbers vx + i·vy (heading need not be unwrapped).
+    """
+    if len(histories) == 1:  # one agent: the plain sums cost a third of the concatenation's
+        t, x, y, hd, sp = histories[0][:5]
+        one = dead_reckoned_raw(t, x, y, hd, sp, window_s)
+        return np.array([one[0]]), np.array([one[1]]), np.array([one[2]], dtype=np.int64)
+    lengths = np.array([h[0].shape[0] for h in histories], dtype=np.int64)
+    t, x, y, hd, sp = (np.concatenate([h[c] for h in histories]).astype(np.float64, copy=False) for c in range(5))
+    ends = np.cumsum(lengths)
+    agent = np.repeat(np.arange(len(histories)), lengths)
+    keep = t >= (t[ends - 1] - window_s - 1e-9)[agent]
+    t, x, y, hd, sp, agent = t[keep], x[keep], y[keep], hd[keep], sp[keep], agent[keep]
+    n = np.bincount(agent, minlength=len(histories))
+    starts = np.concatenate([[0], np.cumsum(n)[:-1]])
+    j = np.arange(t.shape[0]) - starts[agent]  # each state's place in its own window
+    dt = np.zeros(t.shape[0])
+    dt[:-1] = np.diff(t)
+    dt[(starts + n - 1)] = 0.0  # no step after a history's newest state
+    w = (j + 1) * dt
+    w[1:] += j[1:] * dt[:-1]  # j·dt_{j−1}: 0 at each history's first state, where j = 0
+    v = sp * np.exp(1j * hd)
+    carried = np.add.reduceat(v * w, starts) / (2 * n)
+    return (np.add.reduceat(x, starts) / n + carried.real, np.add.reduceat(y, starts) / n + carried.imag,
+            n.astype(np.int64))
 
 
 def dead_reckoned_position(h: ResampledHistory) -> tuple[float, float]:

@@ -28,7 +28,16 @@ import numpy.typing as npt
 from pydantic import BaseModel, ValidationError
 
 from service.errors import RequestInvalid, TooLarge
-from service.history import MAX_SPEED_MPS, HistoryError, ResampledHistory, anchored, plausible_many, resample
+from service.history import (
+    MAX_SPEED_MPS,
+    RAW_ANCHOR_WINDOWS_S,
+    HistoryError,
+    ResampledHistory,
+    anchored,
+    dead_reckoned_many,
+    plausible_many,
+    resample,
+)
 from service.maps import SiteMap
 from service.raster import RasterSpec
 from service.schemas import (
@@ -308,11 +317,16 @@ def intake(req: PredictRequest, site: SiteMap, spec: RasterSpec, *, max_history_
     sizes: list[tuple[float, float]] = []
     warnings: list[list[dict[str, str]]] = []
     checked = plausible_many(cols, max_gap_s).tolist()  # every agent's checks at once; a failing one is named below
+    reckoned: list[tuple[float, float, int] | None] = [None] * len(cols)
+    if spec.anchor in RAW_ANCHOR_WINDOWS_S and all(checked):  # the raw-window origins of all agents at once too
+        rx, ry, rn = dead_reckoned_many([(c["t"], c["x"], c["y"], c["heading"], c["speed"]) for c in cols],
+                                        RAW_ANCHOR_WINDOWS_S[spec.anchor])
+        reckoned = list(zip(rx.tolist(), ry.tolist(), rn.tolist()))
     for i, (agent, c) in enumerate(zip(req.agents, cols)):
         try:
             h = anchored(resample(c["t"], c["x"], c["y"], c["heading"], c["speed"], c["accel"], c["yaw_rate"],
                                   steps=spec.history_steps, step_s=spec.history_step_s, max_gap_s=max_gap_s,
-                                  checked=checked[i], anchor=spec.anchor),
+                                  checked=checked[i], anchor=spec.anchor, reckoned=reckoned[i]),
                          spec.anchor)
         except HistoryError as exc:
             loc: list[str | int] = ["body", "agents", i, "history"]

@@ -254,6 +254,13 @@ def test_intake_and_samples_take_the_raw_window_anchor(tmp_path: Path) -> None:
     want = dead_reckoned_raw(*(np.array([s[k] for s in hist], float) for k in ("t", "x", "y", "heading", "speed")), 8.0)
     assert v4.poses[0, :2] == pytest.approx(want[:2]) and want[2] == 9
     assert abs(v4.poses[0, 0] - v3.poses[0, 0]) > 1e-3  # 9 fixes averaged, not the grid's
+    # several agents are reckoned in one pass: the same origins as each alone
+    many = [{"agent_id": f"a{k}", "history": [{**s, "x": s["x"] + 20.0 * k} for s in hist[k:]]} for k in range(3)]
+    req3 = parse_request(json.dumps({"site_id": "demo-pit", "agents": many}).encode())
+    v4many = intake(req3, site, V4, **kw)  # type: ignore[arg-type]
+    for k in range(3):
+        alone = parse_request(json.dumps({"site_id": "demo-pit", "agents": [many[k]]}).encode())
+        assert v4many.poses[k] == pytest.approx(intake(alone, site, V4, **kw).poses[0], abs=1e-9)  # type: ignore[arg-type]
     # the sample builder: clean samples keep their newest position, degraded ones average 8 s of feed
     data = _dataset(tmp_path / "d", share=0.5)
     recut(data, "cpu96v4", progress=False)
@@ -292,3 +299,26 @@ def test_perturbation_moves_the_raw_window_anchor_by_the_newest_states_share(tmp
     np.testing.assert_allclose(moved.arrays["pose"][:, :2] - ds.arrays["pose"][idx, :2], w * dxy, atol=1e-9)
     unmoved = perturbed(ds, sites, list(ds.meta["sites"]["test"]), idx, np.zeros_like(dxy), 0.0)
     np.testing.assert_array_equal(unmoved.rasters, np.asarray(ds.rasters[idx]))  # drawn again: the same images
+
+
+def test_many_histories_reckoned_at_once_agree_with_each_alone() -> None:
+    """The service reckons a request's agents in one pass (``dead_reckoned_many``); the sample builder one at a time
+    (``dead_reckoned_raw``): the same origins, against the plain carried-forward mean written out."""
+    from service.history import dead_reckoned_many, dead_reckoned_raw
+
+    rng = np.random.default_rng(7)
+    hists = []
+    for n in (1, 2, 5, 26, 90, 3):
+        t = np.cumsum(rng.uniform(0.05, 1.0, n))
+        hists.append((t, rng.normal(0, 50, n), rng.normal(0, 50, n), rng.uniform(-9, 9, n), rng.uniform(0, 12, n)))
+    xs, ys, ns = dead_reckoned_many(hists, 8.0)
+    for k, (t, x, y, hd, sp) in enumerate(hists):
+        first = int(np.searchsorted(t, t[-1] - 8.0 - 1e-9))
+        vx, vy = sp * np.cos(hd), sp * np.sin(hd)
+        carried = [sum(0.5 * (vx[i] + vx[i + 1]) * (t[i + 1] - t[i]) for i in range(j, len(t) - 1)) for j in range(first, len(t))]
+        carried_y = [sum(0.5 * (vy[i] + vy[i + 1]) * (t[i + 1] - t[i]) for i in range(j, len(t) - 1)) for j in range(first, len(t))]
+        want = (np.mean(x[first:] + carried), np.mean(y[first:] + carried_y), len(t) - first)
+        assert (xs[k], ys[k]) == pytest.approx(want[:2], abs=1e-9) and ns[k] == want[2]
+        assert dead_reckoned_raw(t, x, y, hd, sp, 8.0) == pytest.approx(want, abs=1e-9)
+    one = dead_reckoned_many(hists[3:4], 8.0)
+    assert (one[0][0], one[1][0]) == pytest.approx((xs[3], ys[3]), abs=1e-9)

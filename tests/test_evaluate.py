@@ -149,7 +149,8 @@ def test_evaluate_writes_every_section(tdata: Path, tmp_path: Path) -> None:
     assert anchor["fleet"]["filtered_m"] < anchor["fleet"]["reported_m"]
     assert anchor["fleet"]["anchor_m"] == pytest.approx(anchor["fleet"]["reported_m"], abs=1e-3)  # cpu96v2: as reported
     floor = res["feeds_test"]["fleet_floor_over_clean"]["mtp_m5"]
-    assert floor == pytest.approx(anchor["fleet"]["filtered_m"] / res["feeds_test"]["methods"]["mtp_m5"]["clean_2hz"]["minADE"])
+    best = min(anchor["fleet"]["filtered_m"], anchor["fleet"]["anchor_m"])  # the better origin at hand
+    assert floor == pytest.approx(best / res["feeds_test"]["methods"]["mtp_m5"]["clean_2hz"]["minADE"])
     assert res["checks"]["test: fleet feed position floor / clean 2 Hz"]["value"] == floor
     assert "newest position off the truth" in (tmp_path / "evaluation.md").read_text()
     st = res["stability"]["perturbation"]

@@ -120,10 +120,10 @@ def _feeds_table(fc: dict[str, Any]) -> list[str]:
                      + " | ".join(f"{anchor[c]['reported_m']:.3f} / {anchor[c].get('anchor_m', float('nan')):.3f} / "
                                   f"{anchor[c]['filtered_m']:.3f}" for c in cls) + " |")
         lines += ["", "Every mode starts from the agent frame's origin (the raster spec's anchor: the newest position as "
-                  "reported, or dead-reckoned from the whole history) and the future is scored where the vehicle "
+                  "reported, or dead-reckoned from the history) and the future is scored where the vehicle "
                   "really goes, so a predictor that knew each future movement exactly, relative to the vehicle, would "
-                  "still score about the error of the origin it starts from; the EKF-filtered figure is the floor a "
-                  "noisy feed sets (`model_export.evaluation.evaluate.anchor_errors`)."]
+                  "still score about the error of the origin it starts from; the better of the anchor and the "
+                  "EKF-filtered position is the floor a noisy feed sets (`model_export.evaluation.evaluate.anchor_errors`)."]
         for m, floor in fc.get("fleet_floor_over_clean", {}).items():
             lines.append(f"For {m}, that floor alone is {floor:.2f}× its clean 2 Hz minADE on the fleet feed.")
     return lines

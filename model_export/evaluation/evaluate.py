@@ -393,10 +393,17 @@ def feed_classes(cols: dict[str, npt.NDArray[Any]] | None, ds: SampleSet, sites:
             d[name]["over_clean"] = d[name]["minADE"] / d["clean_2hz"]["minADE"]
     out["anchor"] = anchor_errors(sets)
     fleet = out["anchor"].get("fleet")
-    # the floor the fleet feed's position noise alone sets, over each model's clean minADE (the check and the report)
-    out["fleet_floor_over_clean"] = {m: fleet["filtered_m"] / d["clean_2hz"]["minADE"] for m, d in out["methods"].items()
+    # the floor the fleet feed's position noise alone sets, over each model's clean minADE (the check and the report):
+    # the error of the better origin at hand, the raster's anchor or the EKF's filtered position
+    out["fleet_floor_over_clean"] = {m: fleet_floor_m(fleet) / d["clean_2hz"]["minADE"] for m, d in out["methods"].items()
                                      if m != "ekf"} if fleet and "clean_2hz" in out["methods"].get("ekf", {}) else {}
     return out
+
+
+def fleet_floor_m(errors: dict[str, float]) -> float:
+    """The origin error a feed leaves (one class of :func:`anchor_errors`), m: the better of the raster's anchor and
+    the EKF's filtered position."""
+    return min(errors["filtered_m"], errors.get("anchor_m", float("inf")))
 
 
 def anchor_errors(sets: dict[str, SampleSet]) -> dict[str, dict[str, float]]:
@@ -405,7 +412,8 @@ def anchor_errors(sets: dict[str, SampleSet]) -> dict[str, dict[str, float]]:
     origin (``anchor_m``: the sample's ``pose``, the raster spec's anchor) and after the EKF has filtered the whole
     history (``filtered_m``). Every mode starts from the origin and the future is scored where the vehicle really goes,
     so a predictor that knew each future movement exactly, relative to the vehicle, would still score about
-    ``anchor_m`` of minADE, and about ``filtered_m`` with the EKF's origin: the floor a noisy feed sets."""
+    ``anchor_m`` of minADE, and about ``filtered_m`` with the EKF's origin: the better of the two is the floor a noisy
+    feed sets (:func:`fleet_floor_m`)."""
     from model_export.evaluation.baselines import ekf_filter
 
     if "clean_2hz" not in sets:
