@@ -65,10 +65,12 @@ class ResampledHistory:
     yaw_rate: npt.NDArray[np.float64]
     #: What the newest ``x``/``y`` are: "newest" = as reported (resampled), else the :func:`anchored` anchor's.
     anchor: str = "newest"
-    #: For a raw-window anchor (:data:`RAW_ANCHOR_WINDOWS_S`): which one :func:`resample` computed, its (x_m, y_m)
-    #: and the newest reported state's weight in it (1 / states averaged). None when not computed.
+    #: For a raw-window anchor (:data:`RAW_ANCHOR_WINDOWS_S`): which one :func:`resample` computed and its (x_m, y_m);
+    #: None when not computed.
     reckoned_anchor: str | None = None
     reckoned_xy: tuple[float, float] | None = None
+    #: The newest reported state's weight in the origin: 1 as reported, 1 / states averaged once dead-reckoned (set
+    #: by :func:`resample` for a raw-window anchor, by :func:`anchored` for the grid's).
     reckoned_newest_weight: float = 1.0
 
     def __len__(self) -> int:
@@ -394,13 +396,15 @@ def anchored(h: ResampledHistory, anchor: str) -> ResampledHistory:
             raise ValueError(f"anchor {anchor!r} needs the reported states: resample the history with "
                              f"anchor={anchor!r} (it was resampled for {h.reckoned_anchor!r})")
         x_m, y_m = h.reckoned_xy
+        weight = h.reckoned_newest_weight
     else:
         x_m, y_m = dead_reckoned_position(h)
+        weight = 1.0 / len(h)
     x, y = h.x.copy(), h.y.copy()
     x[-1], y[-1] = x_m, y_m
     return ResampledHistory(h.t, x, y, h.heading, h.speed, h.accel, h.yaw_rate, anchor=anchor,
                             reckoned_anchor=h.reckoned_anchor, reckoned_xy=h.reckoned_xy,
-                            reckoned_newest_weight=h.reckoned_newest_weight)
+                            reckoned_newest_weight=weight)
 
 
 def resample_states(states: Sequence[dict[str, float | None]], **kwargs: Any) -> ResampledHistory:

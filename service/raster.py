@@ -25,8 +25,8 @@ Two versions of the drawing (``RasterSpec.version``, part of the model file):
 
 The anchor (``RasterSpec.anchor``, part of the model file too): the image is centred on the newest reported
 position, or (presets ``*v3``, ``*v4``) on the dead-reckoned one (:func:`service.history.anchored`: of the grid
-states, or ``*v4`` of every reported state of the last 8 s), where the newest box is drawn as well. Every mode starts there, so the service and the sample builder take the agent frame's origin from
-the same function.
+states, or ``*v4`` of every reported state of the last 8 s), where the newest box is drawn as well. Every mode
+starts there, so the service and the sample builder take the agent frame's origin from the same function.
 """
 
 from __future__ import annotations

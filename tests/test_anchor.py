@@ -73,6 +73,7 @@ def test_anchored_moves_only_the_newest_position_once() -> None:
     np.testing.assert_array_equal(a.x[:-1], h.x[:-1])
     np.testing.assert_array_equal(a.heading, h.heading)
     assert anchored(a, "dead_reckoned") is a and anchored(h, "newest") is h
+    assert a.reckoned_newest_weight == pytest.approx(1 / 6) and h.reckoned_newest_weight == 1.0  # the newest's share
     with pytest.raises(ValueError, match="re-anchored 'newest'"):
         anchored(a, "newest")
     with pytest.raises(ValueError, match="'centroid' is not one of"):

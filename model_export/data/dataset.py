@@ -219,10 +219,8 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
                 continue
             fx, fy = np.interp(ft, t, x), np.interp(ft, t, y)
             fsp = np.interp(ft, t, sp)
-            pose = anchored(rh, cfg.anchor).newest_pose  # the stored history stays as reported (the baselines')
-            # how much the newest reported position counts in that origin (the stability figures move it)
-            weight = (1.0 if cfg.anchor == "newest" else
-                      rh.reckoned_newest_weight if cfg.anchor in RAW_ANCHOR_WINDOWS_S else 1.0 / len(rh))
+            origin = anchored(rh, cfg.anchor)  # the stored history stays as reported (the baselines')
+            pose = origin.newest_pose
             fut_site = np.stack([fx, fy], axis=1)
             fut_agent = site_to_agent(fut_site, pose[:2], pose[2])
             hist = np.full((k, 7), np.nan, dtype=np.float32)
@@ -242,7 +240,7 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
             out["width_m"].append(width)
             out["manoeuvre"].append(MANOEUVRES.index(classify_manoeuvre(fut_agent, fsp)))
             out["degraded"].append(degraded)
-            out["anchor_weight"].append(weight)
+            out["anchor_weight"].append(origin.reckoned_newest_weight)  # the stability figures move the origin by it
             site_ids.append(site_id)
     dtypes = {"state": np.float32, "history": np.float32, "history_len": np.int16, "pose": np.float64,
               "future": np.float32, "future_site": np.float64, "track_id": np.int32, "t": np.float64,
