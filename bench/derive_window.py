@@ -1,13 +1,14 @@
-"""Derived accel / yaw rate: what the least-squares window (``service.history.DERIVE_WINDOW_S``) costs per feed.
+"""Derived accel / yaw rate: what the derivation (``RasterSpec.derive_window_s`` / ``derive_min_states``) costs per feed.
 
-    python bench/derive_window.py [--data data/default] [--model runs/v4/m5s/calibrated.pt] [--preset cpu96v4]
-                                  [--windows 2.0,1.0,1.5,3.0] [--samples 2000]
+    python bench/derive_window.py [--data data/default] [--model models/default.pt] [--preset cpu96v5]
+                                  [--windows 2.0:2,1.0:3,1.0:2,3.0:2] [--samples 2000]
 
 Re-feeds the same test windows of a built dataset at three input qualities (``clean_2hz``, ``no_derivatives``: 2 Hz
 without accel or yaw rate, ``fleet``: 1 Hz with noise and without them; :mod:`model_export.data.feedclass`) once per
-window and prints minADE of the model and of the physics baselines for each. The window is patched into the
-derivation in-process; the model is the one given, trained with the derivation of its time, so its figures for
-other windows are fed inputs it was not trained on, while the baselines' are not.
+derivation (``WINDOW_S:MIN_STATES``: the least-squares window and the fewest reported states it is widened to) and
+prints minADE of the model and of the physics baselines for each. The model is the one given, trained with the
+derivation of its own raster spec, so its figures for the others are fed inputs it was not trained on, while the
+baselines' are not.
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import service.history as history  # noqa: E402
 from model_export.data.feedclass import feed_class_sets  # noqa: E402
 from model_export.data.samples import SampleSet  # noqa: E402
 from model_export.evaluation.evaluate import baselines, predict_model, read_set_tracks  # noqa: E402
@@ -31,9 +31,10 @@ from service.raster import get_preset  # noqa: E402
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=Path("data/default"))
-    ap.add_argument("--model", type=Path, default=Path("runs/v4/m5s/calibrated.pt"))
-    ap.add_argument("--preset", default="cpu96v4")
-    ap.add_argument("--windows", default="2.0,1.0,1.5,3.0", help="comma-separated windows, s")
+    ap.add_argument("--model", type=Path, default=Path("models/default.pt"))
+    ap.add_argument("--preset", default="cpu96v5", help="the test samples' preset (their sites)")
+    ap.add_argument("--windows", default="2.0:2,1.0:3,1.0:2,3.0:2",
+                    help="comma-separated derivations WINDOW_S[:MIN_STATES] (min states default 2)")
     ap.add_argument("--samples", type=int, default=2000)
     args = ap.parse_args()
     sites = load_maps_dir(args.data / "maps")
@@ -41,9 +42,11 @@ def main() -> int:
     cols = read_set_tracks(args.data, sites)
     if cols is None:
         raise SystemExit(f"{args.data}: no tracks.parquet / tracks.csv to re-feed the windows from")
-    spec = get_preset(args.preset)
-    for window_s in (float(w) for w in args.windows.split(",")):
-        history._derive.__defaults__ = (window_s,)  # the resampler's derivation, this process only
+    base = get_preset(args.preset)
+    for item in args.windows.split(","):
+        window, _, states = item.partition(":")
+        window_s, min_states = float(window), int(states or 2)
+        spec = base.model_copy(update={"derive_window_s": window_s, "derive_min_states": min_states})
         sets = feed_class_sets(cols, sites, names, spec, classes=["clean_2hz", "no_derivatives", "fleet"],
                                max_samples=args.samples)
         row = []
@@ -53,7 +56,7 @@ def main() -> int:
             model_ade = float(np.hypot(*(traj - gt[:, None]).transpose(3, 0, 1, 2)).mean(-1).min(1).mean())
             base = {p.method: float(np.hypot(*(p.traj[:, 0] - gt).transpose(2, 0, 1)).mean()) for p in baselines(fs)}
             row.append(f"{name}: model {model_ade:.3f}, " + ", ".join(f"{k} {v:.3f}" for k, v in base.items()))
-        print(f"window {window_s:.1f} s (minADE m, {len(gt)} windows) | " + " | ".join(row), flush=True)
+        print(f"window {window_s:.1f} s, >= {min_states} states (minADE m, {len(gt)} windows) | " + " | ".join(row), flush=True)
     return 0
 
 

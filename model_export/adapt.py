@@ -205,11 +205,10 @@ def build_mine_samples(cfg: AdaptConfig, sites: dict[str, SiteMap], spec_name: s
                        timings: dict[str, float]) -> MineData:
     """Samples of the mine split by time (module docstring, 1 and 2) → ``work/samples/<preset>/``."""
     spec = get_preset(spec_name)
-    base_cfg = dict(history_steps=spec.history_steps, step_s=spec.history_step_s, stride_s=cfg.stride_s,
-                    anchor=spec.anchor)
     # Logs are taken as logged; simulated histories are degraded as fleet feeds send them (as the base was trained).
-    log_cfg = ExtractConfig(**base_cfg, feed_seed=cfg.seed)  # type: ignore[arg-type]
-    sim_cfg = ExtractConfig(**base_cfg, feeds=FeedMix(share=DEFAULT_DEGRADED_SHARE), feed_seed=cfg.seed)  # type: ignore[arg-type]
+    log_cfg = ExtractConfig.for_spec(spec, stride_s=cfg.stride_s, feed_seed=cfg.seed)
+    sim_cfg = ExtractConfig.for_spec(spec, stride_s=cfg.stride_s, feeds=FeedMix(share=DEFAULT_DEGRADED_SHARE),
+                                     feed_seed=cfg.seed)
     sources: dict[str, Any] = {}
     hashed = sorted(Path(sm.source) for sm in sites.values())
     t0 = time.perf_counter()

@@ -206,21 +206,25 @@ def _unwrap(heading: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
 
 
 #: Derived accel / yaw rate: the slope of a least-squares line through the states of the last
-#: ``DERIVE_WINDOW_S`` seconds up to each state. A two-point difference of 1 Hz GNSS course (0.02 rad noise)
-#: has ~0.03 rad/s of noise, which bends a 6-s constant-turn extrapolation by metres; the fit averages it down.
+#: ``DERIVE_WINDOW_S`` seconds up to each state, widened to reach ``DERIVE_MIN_STATES`` reported states. A
+#: two-point difference of 1 Hz GNSS course (0.02 rad noise) has ~0.03 rad/s of noise, which bends a 6-s
+#: constant-turn extrapolation by metres; the fit averages it down. These are the defaults (a model file without
+#: ``RasterSpec.derive_window_s``); a raster spec names its own, since the derivation is part of what the model sees.
 DERIVE_WINDOW_S = 2.0
+DERIVE_MIN_STATES = 2
 
 
-def _derive(values: npt.NDArray[np.float64], t: npt.NDArray[np.float64],
-            window_s: float = DERIVE_WINDOW_S) -> npt.NDArray[np.float64]:
-    """d(values)/dt at each state: least-squares slope over the trailing ``window_s`` (≥ 2 states; the first state:
-    the slope to the next one). Every window at once, as rows of a masked (n, longest window) matrix, in time and
-    value relative to the window's newest state (the slope is the same; epoch-second times keep their digits)."""
+def _derive(values: npt.NDArray[np.float64], t: npt.NDArray[np.float64], window_s: float = DERIVE_WINDOW_S,
+            min_states: int = DERIVE_MIN_STATES) -> npt.NDArray[np.float64]:
+    """d(values)/dt at each state: least-squares slope over the trailing ``window_s``, widened back to at least
+    ``min_states`` states where the history has them (≥ 2; the first state: the slope to the next one). Every
+    window at once, as rows of a masked (n, longest window) matrix, in time and value relative to the window's
+    newest state (the slope is the same; epoch-second times keep their digits)."""
     n = values.shape[0]
     if n < 2:
         return np.zeros_like(values)
     i = np.arange(n)
-    first = np.minimum(np.searchsorted(t, t - window_s - 1e-9, side="left"), i - 1)
+    first = np.maximum(np.minimum(np.searchsorted(t, t - window_s - 1e-9, side="left"), i - max(min_states, 2) + 1), 0)
     first[0] = 0
     last = np.maximum(i, 1)  # inclusive: the first state's window is states 0 and 1
     length = last - first + 1
@@ -249,11 +253,14 @@ def resample(
     checked: bool = False,
     anchor: str = "newest",
     reckoned: tuple[float, float, int] | None = None,
+    derive_window_s: float = DERIVE_WINDOW_S,
+    derive_min_states: int = DERIVE_MIN_STATES,
 ) -> ResampledHistory:
     """Validate (unless ``checked``: :func:`plausible_many` passed it), then resample onto ``t_newest − K·step_s`` for K = steps−1 … 0 (only K within the history).
 
     NaN in ``accel`` / ``yaw_rate`` (or ``None``) is filled from the raw states: the slope of speed / unwrapped
-    heading over the trailing ``DERIVE_WINDOW_S`` (:func:`_derive`). For a raw-window ``anchor``
+    heading over the trailing ``derive_window_s`` and at least ``derive_min_states`` states (:func:`_derive`; the
+    raster spec's ``derive_window_s`` / ``derive_min_states``). For a raw-window ``anchor``
     (:data:`RAW_ANCHOR_WINDOWS_S`) the dead-reckoned position of the reported states in its window is computed here,
     where they still are (:func:`dead_reckoned_raw`), for :func:`anchored` to use; the history itself is unchanged.
     ``reckoned`` gives that (x_m, y_m, states used) when the caller computed it already, for many histories at once
@@ -272,10 +279,10 @@ def resample(
     aa = np.full(n, np.nan) if accel is None else np.asarray(accel, dtype=np.float64).copy()
     ww = np.full(n, np.nan) if yaw_rate is None else np.asarray(yaw_rate, dtype=np.float64).copy()
     if np.isnan(aa).any():
-        d = _derive(ss, tt)
+        d = _derive(ss, tt, derive_window_s, derive_min_states)
         aa = np.where(np.isnan(aa), d, aa)
     if np.isnan(ww).any():
-        d = _derive(hh, tt)
+        d = _derive(hh, tt, derive_window_s, derive_min_states)
         ww = np.where(np.isnan(ww), d, ww)
     # Grid points inside [t_first, t_newest], tolerance 1 ms so 10 Hz input hits a 0.5 s grid exactly.
     span = tt[-1] - tt[0]

@@ -27,6 +27,10 @@ The anchor (``RasterSpec.anchor``, part of the model file too): the image is cen
 position, or (presets ``*v3``, ``*v4``) on the dead-reckoned one (:func:`service.history.anchored`: of the grid
 states, or ``*v4`` of every reported state of the last 8 s), where the newest box is drawn as well. Every mode
 starts there, so the service and the sample builder take the agent frame's origin from the same function.
+
+The derivation (``RasterSpec.derive_window_s`` / ``derive_min_states``, part of the model file): how accel and yaw
+rate a feed omits are derived (:func:`service.history.resample`): over 2 s and at least 2 reported states, or (preset
+``cpu96v5``) over 1 s and at least 3, which a 2 Hz feed fills in 1 s and a 1 Hz feed in 2 s.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from service.history import Anchor, anchored
+from service.history import DERIVE_MIN_STATES, DERIVE_WINDOW_S, Anchor, anchored
 
 if TYPE_CHECKING:
     from service.history import ResampledHistory
@@ -69,6 +73,15 @@ class RasterSpec(BaseModel):
                     "position; 'dead_reckoned' = every history grid position carried forward to the newest time by "
                     "the history's speeds and headings, averaged (service.history.anchored); 'dead_reckoned_8s' = "
                     "the same over every reported state of the last 8 s. Heading is the newest reported either way.")
+    derive_window_s: float = Field(
+        default=DERIVE_WINDOW_S, gt=0.0, le=10.0,
+        description="Accel / yaw rate a feed omits are derived as the least-squares slope of speed / heading over "
+                    "the reported states of the last derive_window_s seconds up to each state, s "
+                    "(service.history._derive).")
+    derive_min_states: int = Field(
+        default=DERIVE_MIN_STATES, ge=2, le=20,
+        description="The derivation window (derive_window_s) widened back to at least this many reported states "
+                    "(a 1 Hz feed's 1-s window holds two).")
 
     @model_validator(mode="after")
     def _agent_inside(self) -> "RasterSpec":
@@ -100,11 +113,14 @@ class RasterSpec(BaseModel):
         return np.stack([(v0 - q[..., 1]) * self.pixel_size_m, (u0 - q[..., 0]) * self.pixel_size_m], axis=-1)
 
 
-def _preset(name: str, size_px: int, pixel_size_m: float, version: int = 1, anchor: Anchor = "newest") -> RasterSpec:
+def _preset(name: str, size_px: int, pixel_size_m: float, version: int = 1, anchor: Anchor = "newest",
+            derive_window_s: float = DERIVE_WINDOW_S, derive_min_states: int = DERIVE_MIN_STATES) -> RasterSpec:
     return RasterSpec(
         name=name,
         version=version,
         anchor=anchor,
+        derive_window_s=derive_window_s,
+        derive_min_states=derive_min_states,
         size_px=size_px,
         pixel_size_m=pixel_size_m,
         agent_px=(size_px / 2.0, size_px / 4.0),
@@ -131,6 +147,10 @@ PRESETS: dict[str, RasterSpec] = {
     "cpu128v3": _preset("cpu128v3", 128, 0.75, version=2, anchor="dead_reckoned"),
     # version 4: version 2 centred on the dead-reckoned mean of the reported states of the last 8 s
     "cpu96v4": _preset("cpu96v4", 96, 1.0, version=2, anchor="dead_reckoned_8s"),
+    # version 5: version 4 with omitted accel / yaw rate derived over at least 1 s and 3 reported states (a 2 Hz
+    # feed's 1 s, a 1 Hz feed's 2 s) instead of 2 s and 2 states
+    "cpu96v5": _preset("cpu96v5", 96, 1.0, version=2, anchor="dead_reckoned_8s", derive_window_s=1.0,
+                       derive_min_states=3),
 }
 DEFAULT_PRESET = "cpu96v4"
 

@@ -234,7 +234,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.history:
             agent = json.loads(Path(args.history).read_text())
             hist = resample_states(agent["history"], steps=spec.history_steps, step_s=spec.history_step_s,
-                                      anchor=spec.anchor)
+                                      anchor=spec.anchor, derive_window_s=spec.derive_window_s,
+                                      derive_min_states=spec.derive_min_states)
             length = float(agent.get("length_m", length))
             width = float(agent.get("width_m", width))
         elif args.x is not None and args.y is not None:

@@ -42,7 +42,14 @@ import numpy.typing as npt
 from model_export.data.feeds import FeedMix, degrade
 from model_export.data.samples import MANOEUVRES, SPLITS, VEHICLE_TYPES
 from service.geometry import site_to_agent
-from service.history import RAW_ANCHOR_WINDOWS_S, HistoryError, anchored, resample
+from service.history import (
+    DERIVE_MIN_STATES,
+    DERIVE_WINDOW_S,
+    RAW_ANCHOR_WINDOWS_S,
+    HistoryError,
+    anchored,
+    resample,
+)
 from service.maps import SiteMap, load_maps_dir
 from service.raster import DEFAULT_PRESET, RasterSpec, get_preset, rasterize
 
@@ -76,6 +83,16 @@ class ExtractConfig:
     #: The agent frame's origin of each sample (``pose``, the frame of ``future``): the raster spec's anchor
     #: (:data:`service.history.ANCHORS`); :func:`build_samples` takes it from the preset.
     anchor: str = "newest"
+    #: How omitted accel / yaw rate are derived (``RasterSpec.derive_window_s`` / ``derive_min_states``):
+    #: :func:`build_samples` takes them from the preset too.
+    derive_window_s: float = DERIVE_WINDOW_S
+    derive_min_states: int = DERIVE_MIN_STATES
+
+    @classmethod
+    def for_spec(cls, spec: RasterSpec, **kwargs: Any) -> "ExtractConfig":
+        """A config whose history grid, anchor and derivation are the raster spec's; ``kwargs`` set the rest."""
+        return cls(history_steps=spec.history_steps, step_s=spec.history_step_s, anchor=spec.anchor,
+                   derive_window_s=spec.derive_window_s, derive_min_states=spec.derive_min_states, **kwargs)
 
 
 def lookback_s(cfg: ExtractConfig, degraded: bool) -> float:
@@ -206,7 +223,8 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
                     hist_cols = degrade(t[wide], x[wide], y[wide], hd[wide], sp[wide], ac[wide], yr[wide],
                                         np.random.default_rng([*feed_key, j]), cfg.feeds, max_gap_s=cfg.max_gap_s)
             try:
-                rh = resample(*hist_cols, steps=k, step_s=step, max_gap_s=cfg.max_gap_s, anchor=cfg.anchor)
+                rh = resample(*hist_cols, steps=k, step_s=step, max_gap_s=cfg.max_gap_s, anchor=cfg.anchor,
+                              derive_window_s=cfg.derive_window_s, derive_min_states=cfg.derive_min_states)
             except HistoryError:
                 skipped["bad_history"] += 1
                 continue
@@ -430,7 +448,8 @@ def build_samples(
     left-hand and pad-dominated sites too.
     """
     spec = get_preset(preset)
-    cfg = replace(cfg or ExtractConfig(history_steps=spec.history_steps, step_s=spec.history_step_s), anchor=spec.anchor)
+    cfg = replace(cfg or ExtractConfig.for_spec(spec), anchor=spec.anchor, derive_window_s=spec.derive_window_s,
+                  derive_min_states=spec.derive_min_states)
     sites = load_maps_dir(maps_dir)
     raw = extract_samples(cols, cfg)
     unknown = sorted(set(raw.site_ids) - set(sites))

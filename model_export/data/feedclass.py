@@ -58,8 +58,7 @@ def feed_class_sets(cols: dict[str, npt.NDArray[Any]], sites: dict[str, SiteMap]
     raws: dict[str, RawSamples] = {}
     for name in names:
         mix = FEED_CLASSES[name] or FeedMix()
-        cfg = ExtractConfig(history_steps=spec.history_steps, step_s=spec.history_step_s, feeds=mix, feed_seed=seed,
-                            stride_s=stride_s, anchor=spec.anchor)
+        cfg = ExtractConfig.for_spec(spec, feeds=mix, feed_seed=seed, stride_s=stride_s)
         raws[name] = extract_samples(part, cfg)
     common = set.intersection(*(set(_keys(r)) for r in raws.values()))
     order = sorted(common)

@@ -8,7 +8,8 @@ split: this reads them from the existing samples (``meta.json``: seed, stride, s
 
 The samples must come out the same apart from their frame: same windows, same degraded feeds, same histories as
 reported (for a preset whose anchor reads more track, ``*v4``, the degraded feeds are drawn over that longer track,
-so their histories are new and only the clean ones are compared). That is checked against the source preset, and a mismatch (different settings than the source was cut
+so their histories are new and only the clean ones are compared; for a preset that derives omitted accel / yaw rate
+otherwise, ``cpu96v5``, the columns before those are compared). That is checked against the source preset, and a mismatch (different settings than the source was cut
 with) is an error, not a new dataset.
 
     python -m model_export.data.recut --data data/default --preset cpu96v3
@@ -30,13 +31,16 @@ from model_export.data.dataset import ExtractConfig, extract_samples, lookback_s
 from model_export.data.feeds import FeedMix
 from model_export.data.samples import SPLITS
 from service.maps import load_maps_dir
-from service.raster import get_preset
+from service.raster import RasterSpec, get_preset
 
 #: Arrays that do not depend on the frame: they must agree with the source preset's exactly.
 SAME_ARRAYS = ("track_id", "t", "vehicle", "degraded", "history", "history_len", "state", "future_site")
 #: Of those, the ones a degraded feed sets: compared on the clean samples alone when the new preset's anchor reads
 #: more track than the source's (:func:`model_export.data.dataset.lookback_s`), so its feeds are drawn anew.
 FEED_ARRAYS = ("history", "history_len", "state")
+#: Of those, the ones holding derived accel / yaw rate, and their columns before those (compared alone when the new
+#: preset derives them otherwise: ``RasterSpec.derive_window_s`` / ``derive_min_states``).
+DERIVED_COLUMNS = {"history": 5, "state": 1}
 
 
 def recut(data: Path, preset: str, source_preset: str | None = None, progress: bool = True) -> dict[str, Any]:
@@ -59,9 +63,9 @@ def recut(data: Path, preset: str, source_preset: str | None = None, progress: b
     if (spec.history_steps, spec.history_step_s) != (src_spec["history_steps"], src_spec["history_step_s"]):
         raise ValueError(f"preset {preset!r} has another history grid than {src!r}: cut new samples instead")
     share = float(manifest.get("degraded_share", DEFAULT_DEGRADED_SHARE))
-    cfg = ExtractConfig(history_steps=spec.history_steps, step_s=spec.history_step_s,
-                        horizon_steps=int(src_meta["horizon_steps"]), stride_s=float(src_meta["stride_s"]),
-                        feeds=FeedMix(share=share), feed_seed=int(src_meta["seed"]), anchor=spec.anchor)
+    cfg = ExtractConfig.for_spec(spec, horizon_steps=int(src_meta["horizon_steps"]),
+                                 stride_s=float(src_meta["stride_s"]), feeds=FeedMix(share=share),
+                                 feed_seed=int(src_meta["seed"]))
     sites = load_maps_dir(data / "maps")
     cols = read_tracks(data / manifest.get("tracks_file", "tracks.parquet"),
                        projections={k: v.projection for k, v in sites.items()})
@@ -74,9 +78,12 @@ def recut(data: Path, preset: str, source_preset: str | None = None, progress: b
                          dataset_hash=src_meta.get("dataset_hash", ""), progress=progress, site_names=names,
                          extra_meta={"cut_again_from": src})
     new_dir = data / "samples" / preset
-    src_cfg = replace(cfg, anchor=str(src_spec.get("anchor", "newest")))
+    src_full = RasterSpec.model_validate(src_spec)
+    src_cfg = replace(cfg, anchor=src_full.anchor)
     # an anchor averaging more reported track draws each degraded feed over that longer track: its noise differs
     wider = any(lookback_s(cfg, d) != lookback_s(src_cfg, d) for d in (False, True))
+    # another derivation of omitted accel / yaw rate changes those columns wherever a feed omitted them
+    derived = (spec.derive_window_s, spec.derive_min_states) != (src_full.derive_window_s, src_full.derive_min_states)
     for split in SPLITS:
         with np.load(src_dir / f"{split}.npz") as old, np.load(new_dir / f"{split}.npz") as new:
             clean = ~old["degraded"].astype(bool) if wider and "degraded" in old else None
@@ -84,6 +91,8 @@ def recut(data: Path, preset: str, source_preset: str | None = None, progress: b
                 if key not in old:
                     continue
                 a, b = old[key], new[key]
+                if derived and key in DERIVED_COLUMNS and len(a) == len(b):
+                    a, b = a[..., :DERIVED_COLUMNS[key]], b[..., :DERIVED_COLUMNS[key]]
                 exact = True
                 if clean is not None and key in FEED_ARRAYS and len(a) == len(b):
                     # interpolated from a longer stretch of the same states: equal to rounding (1e-14)

@@ -123,7 +123,7 @@ def drivable_pixels(mask: npt.NDArray[np.uint8], *, threshold: int = 127,
         n, labels, stats, _ = cv2.connectedComponentsWithStats(out, connectivity=8)
         keep = stats[:, cv2.CC_STAT_AREA] >= min_area_px
         keep[0] = False
-        out = keep.astype(np.uint8)[labels]
+        out = keep.astype(np.uint8)[np.asarray(labels, dtype=np.int32)]
         del labels
     if min_hole_px > 1:
         holes = (out == 0).astype(np.uint8)

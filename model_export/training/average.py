@@ -8,8 +8,8 @@ model: ``python -m model_export.evaluation.evaluate --split val``.
         --out runs/v2/m5mix/best.pt
 
 Every checkpoint must have the same network (``model_config``), raster (``raster_spec``) and parameter names and
-shapes; the one exception is a raster preset that draws the same pixels around another anchor (a fine-tune that
-re-centred the model, ``RasterSpec.anchor``): the average takes the last checkpoint's. Floating-point parameters and buffers (batch-norm statistics included) are averaged in float64 with the
+shapes; the one exception is a raster preset that draws the same pixels around another anchor or derives omitted inputs otherwise (a fine-tune that
+re-centred the model, ``RasterSpec.anchor``, or re-derived its inputs): the average takes the last checkpoint's. Floating-point parameters and buffers (batch-norm statistics included) are averaged in float64 with the
 weights (which must be positive; they are normalised to sum to 1) and cast back; integer buffers (batch-norm's
 step counters) are taken from the last checkpoint. The output is a copy of the last checkpoint with the averaged
 ``model_state``, without the optimizer state (a soup is a model, not a run to resume), and with ``averaged_from``
@@ -40,7 +40,7 @@ def parse_part(text: str) -> tuple[Path, float]:
 
 
 def _recentring(c: dict[str, Any], last: dict[str, Any]) -> bool:
-    """Whether ``c`` differs from ``last`` only by a raster preset that draws the same pixels around another anchor
+    """Whether ``c`` differs from ``last`` only by a raster preset that draws the same pixels around another anchor or derivation
     (:func:`model_export.training.train.recentred`): the average is served the last one's way."""
     from model_export.training.train import recentred
     from service.raster import RasterSpec

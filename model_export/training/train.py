@@ -245,13 +245,15 @@ def _model_config(cfg: TrainConfig, train: SampleSet) -> ModelConfig:
 
 
 def recentred(preset: str | None, spec: RasterSpec) -> bool:
-    """Whether raster preset ``preset`` draws exactly as ``spec`` and differs only in its anchor (``RasterSpec.anchor``):
-    a checkpoint trained on it may be fine-tuned on (and served with) ``spec``."""
+    """Whether raster preset ``preset`` draws exactly as ``spec`` and differs only in its anchor (``RasterSpec.anchor``)
+    or in how omitted accel / yaw rate are derived (``derive_window_s`` / ``derive_min_states``): a checkpoint trained
+    on it may be fine-tuned on (and served with) ``spec``."""
     try:
         old = get_preset(preset or "")
     except ValueError:
         return False
-    return old.model_copy(update={"name": spec.name, "anchor": spec.anchor}) == spec
+    same = {k: getattr(spec, k) for k in ("name", "anchor", "derive_window_s", "derive_min_states")}
+    return old.model_copy(update=same) == spec
 
 
 def _init_model(cfg: TrainConfig, train: SampleSet) -> tuple[MTPNet, ModelConfig]:
@@ -266,7 +268,7 @@ def _init_model(cfg: TrainConfig, train: SampleSet) -> tuple[MTPNet, ModelConfig
         if not recentred(mcfg.raster_preset, train.spec):
             raise ValueError(f"--init {cfg.init_from}: trained on raster preset {mcfg.raster_preset!r}, {cfg.data} holds "
                              f"{train.spec.name!r}")
-        mcfg.raster_preset = train.spec.name  # the same drawing centred on another anchor: the fine-tune re-centres it
+        mcfg.raster_preset = train.spec.name  # the same drawing, another anchor or derivation: the fine-tune adapts it
     if mcfg.drive_side is None:  # a checkpoint from before drive-side canonicalisation: it was served this side
         mcfg.drive_side = cfg.drive_side
     elif cfg.drive_side != mcfg.drive_side:

@@ -1,0 +1,111 @@
+"""How omitted accel / yaw rate are derived (``RasterSpec.derive_window_s`` / ``derive_min_states``): the estimator,
+that the service's intake and the sample builder take it from the raster spec, and that a re-cut changes only the
+derived columns."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+from service_helpers import REPO
+
+from model_export.data.recut import recut
+from model_export.data.samples import SampleSet
+from model_export.training.train import recentred
+from service.history import _derive, resample
+from service.intake import intake, parse_request
+from service.maps import load_site_map
+from service.raster import RasterSpec, get_preset
+from tests.test_anchor import _dataset
+
+V4, V5 = get_preset("cpu96v4"), get_preset("cpu96v5")
+
+
+def _slopes_one_state_at_a_time(values: np.ndarray, t: np.ndarray, window_s: float, min_states: int) -> np.ndarray:
+    """The estimator's definition: the least-squares slope over the trailing window, widened to ``min_states``."""
+    out = np.zeros(values.shape[0])
+    for i in range(values.shape[0]):
+        if i == 0:
+            j, k = 0, 2
+        else:
+            j = min(int(np.searchsorted(t, t[i] - window_s - 1e-9, side="left")), i - max(min_states, 2) + 1)
+            j, k = max(j, 0), i + 1
+        out[i] = np.polyfit(t[j:k] - t[0], values[j:k], 1)[0]
+    return out
+
+
+def test_derivation_widens_the_window_to_its_fewest_states() -> None:
+    rng = np.random.default_rng(4)
+    for _ in range(40):
+        n = int(rng.integers(2, 30))
+        t = np.cumsum(float(rng.choice([0.1, 0.5, 1.0])) * rng.uniform(0.7, 1.3, n))
+        v = np.cumsum(rng.normal(0, 0.3, n))
+        for window_s, states in ((1.0, 3), (2.0, 2), (0.5, 4)):
+            np.testing.assert_allclose(_derive(v, t, window_s, states),
+                                       _slopes_one_state_at_a_time(v, t, window_s, states), rtol=1e-6, atol=1e-9)
+    # 1 Hz: a 1-s window holds two states, so three states reach 2 s back; 2 Hz: 1 s holds three already
+    t1, t2 = np.arange(6.0), np.arange(12) * 0.5
+    v1, v2 = np.array([0, 0, 0, 0, 1, 3.0]), np.r_[np.zeros(9), 0.5, 1.5, 3.0]
+    assert _derive(v1, t1, 1.0, 3)[-1] == pytest.approx(np.polyfit(t1[-3:], v1[-3:], 1)[0])
+    assert _derive(v2, t2, 1.0, 3)[-1] == pytest.approx(np.polyfit(t2[-3:], v2[-3:], 1)[0])
+    assert _derive(v2, t2, 2.0, 2)[-1] == pytest.approx(np.polyfit(t2[-5:], v2[-5:], 1)[0])
+    # the defaults are the 2-s window of two states that models without the fields were trained with
+    np.testing.assert_array_equal(_derive(v2, t2), _derive(v2, t2, 2.0, 2))
+
+
+def test_spec_fields_default_to_the_old_derivation_and_are_checked() -> None:
+    old = V4.model_dump()
+    for k in ("derive_window_s", "derive_min_states"):
+        old.pop(k)
+    spec = RasterSpec.model_validate(old)  # a model file written before the fields existed
+    assert (spec.derive_window_s, spec.derive_min_states) == (2.0, 2)
+    assert (V5.derive_window_s, V5.derive_min_states) == (1.0, 3)
+    for bad in ({"derive_window_s": 0.0}, {"derive_window_s": -1.0}, {"derive_min_states": 1}):
+        with pytest.raises(ValidationError):
+            RasterSpec.model_validate({**V4.model_dump(), **bad})
+    # the same drawing: a checkpoint of one preset fine-tunes on the other, not on another drawing
+    assert recentred("cpu96v4", V5) and recentred("cpu96v5", V4) and recentred("cpu96v2", V5)
+    assert not recentred("cpu96", V5) and not recentred("cpu128v2", V5)
+
+
+def test_intake_derives_as_the_spec_says() -> None:
+    site = load_site_map(Path(REPO) / "maps" / "demo-pit.geojson")
+    n = 12  # 2 Hz, a turn that begins in the last second: heading only, no yaw rate reported
+    t = 0.5 * np.arange(n)
+    heading = np.r_[np.zeros(9), 0.05, 0.15, 0.3]
+    hist = [{"t": float(t[i]), "x": -380.0 + 4.0 * i, "y": -5.0, "heading": float(heading[i]), "speed": 8.0}
+            for i in range(n)]
+    req = parse_request(json.dumps({"site_id": "demo-pit", "agents": [{"agent_id": "a", "history": hist}]}).encode())
+    kw = dict(max_history_states=100, max_gap_s=2.0, bounds_margin_m=50.0)
+    v4, v5 = intake(req, site, V4, **kw), intake(req, site, V5, **kw)  # type: ignore[arg-type]
+    assert v4.histories[0].yaw_rate[-1] == pytest.approx(np.polyfit(t[-5:], heading[-5:], 1)[0])
+    assert v5.histories[0].yaw_rate[-1] == pytest.approx(np.polyfit(t[-3:], heading[-3:], 1)[0])
+    assert v5.histories[0].yaw_rate[-1] > 1.5 * v4.histories[0].yaw_rate[-1]  # the shorter window lags less
+    # a reported yaw rate is never replaced
+    given = [{**s, "yaw_rate": 0.01} for s in hist]
+    req2 = parse_request(json.dumps({"site_id": "demo-pit", "agents": [{"agent_id": "a", "history": given}]}).encode())
+    np.testing.assert_allclose(intake(req2, site, V5, **kw).histories[0].yaw_rate, 0.01)  # type: ignore[arg-type]
+    h = resample(t, np.arange(n) * 4.0, np.zeros(n), heading, np.full(n, 8.0), derive_window_s=1.0,
+                 derive_min_states=3)
+    assert h.yaw_rate[-1] == pytest.approx(v5.histories[0].yaw_rate[-1])
+
+
+def test_recut_for_another_derivation_changes_only_the_derived_columns(tmp_path: Path) -> None:
+    data = _dataset(tmp_path / "d", share=0.5)
+    recut(data, "cpu96v4", progress=False)
+    recut(data, "cpu96v5", source_preset="cpu96v4", progress=False)
+    changed = 0
+    for split in ("train", "val", "test"):
+        old, new = SampleSet.load(data / "samples" / "cpu96v4", split), SampleSet.load(data / "samples" / "cpu96v5", split)
+        assert new.spec == V5 and len(new) == len(old)
+        for key in ("t", "track_id", "degraded", "pose", "future", "anchor_weight"):
+            np.testing.assert_array_equal(new.arrays[key], old.arrays[key])
+        np.testing.assert_array_equal(new.arrays["history"][..., :5], old.arrays["history"][..., :5])
+        np.testing.assert_array_equal(new.rasters, old.rasters)  # the drawing does not read accel or yaw rate
+        deg = new.arrays["degraded"].astype(bool)
+        np.testing.assert_array_equal(new.arrays["state"][~deg], old.arrays["state"][~deg])  # logged, not derived
+        changed += int(np.sum(np.any(new.arrays["state"][deg] != old.arrays["state"][deg], axis=1)))
+    assert changed > 0
