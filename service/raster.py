@@ -29,8 +29,9 @@ states, or ``*v4`` of every reported state of the last 8 s), where the newest bo
 starts there, so the service and the sample builder take the agent frame's origin from the same function.
 
 The derivation (``RasterSpec.derive_window_s`` / ``derive_min_states``, part of the model file): how accel and yaw
-rate a feed omits are derived (:func:`service.history.resample`): over 2 s and at least 2 reported states, or (preset
-``cpu96v5``) over 1 s and at least 3, which a 2 Hz feed fills in 1 s and a 1 Hz feed in 2 s.
+rate a feed omits are derived (:func:`service.history.resample`): the least-squares slope over the last 2 s of
+reported states, at least 2 of them, or (preset ``cpu96v5``) at least 3, so a jittered 1 Hz feed never falls back
+to a two-point difference.
 """
 
 from __future__ import annotations
@@ -147,10 +148,9 @@ PRESETS: dict[str, RasterSpec] = {
     "cpu128v3": _preset("cpu128v3", 128, 0.75, version=2, anchor="dead_reckoned"),
     # version 4: version 2 centred on the dead-reckoned mean of the reported states of the last 8 s
     "cpu96v4": _preset("cpu96v4", 96, 1.0, version=2, anchor="dead_reckoned_8s"),
-    # version 5: version 4 with omitted accel / yaw rate derived over at least 1 s and 3 reported states (a 2 Hz
-    # feed's 1 s, a 1 Hz feed's 2 s) instead of 2 s and 2 states
-    "cpu96v5": _preset("cpu96v5", 96, 1.0, version=2, anchor="dead_reckoned_8s", derive_window_s=1.0,
-                       derive_min_states=3),
+    # version 5: version 4 with omitted accel / yaw rate derived over 2 s widened to at least 3 reported states (a
+    # jittered or gappy 1 Hz feed's 2 s often holds only two: a two-point difference of a noisy course)
+    "cpu96v5": _preset("cpu96v5", 96, 1.0, version=2, anchor="dead_reckoned_8s", derive_min_states=3),
 }
 DEFAULT_PRESET = "cpu96v4"
 

@@ -62,7 +62,7 @@ def test_spec_fields_default_to_the_old_derivation_and_are_checked() -> None:
         old.pop(k)
     spec = RasterSpec.model_validate(old)  # a model file written before the fields existed
     assert (spec.derive_window_s, spec.derive_min_states) == (2.0, 2)
-    assert (V5.derive_window_s, V5.derive_min_states) == (1.0, 3)
+    assert (V5.derive_window_s, V5.derive_min_states) == (2.0, 3)
     for bad in ({"derive_window_s": 0.0}, {"derive_window_s": -1.0}, {"derive_min_states": 1}):
         with pytest.raises(ValidationError):
             RasterSpec.model_validate({**V4.model_dump(), **bad})
@@ -73,23 +73,21 @@ def test_spec_fields_default_to_the_old_derivation_and_are_checked() -> None:
 
 def test_intake_derives_as_the_spec_says() -> None:
     site = load_site_map(Path(REPO) / "maps" / "demo-pit.geojson")
-    n = 12  # 2 Hz, a turn that begins in the last second: heading only, no yaw rate reported
-    t = 0.5 * np.arange(n)
-    heading = np.r_[np.zeros(9), 0.05, 0.15, 0.3]
-    hist = [{"t": float(t[i]), "x": -380.0 + 4.0 * i, "y": -5.0, "heading": float(heading[i]), "speed": 8.0}
-            for i in range(n)]
+    # a jittered 1 Hz feed, heading only (no yaw rate reported): its last 2 s hold two states, its last three 2.2 s
+    t = np.array([0.0, 1.0, 2.1, 2.9, 4.0, 5.0, 6.1, 7.2])
+    heading = np.array([0.0, 0.01, -0.01, 0.0, 0.02, 0.0, 0.03, 0.01])
+    hist = [{"t": float(t[i]), "x": -380.0 + 8.0 * t[i], "y": -5.0, "heading": float(heading[i]), "speed": 8.0}
+            for i in range(len(t))]
     req = parse_request(json.dumps({"site_id": "demo-pit", "agents": [{"agent_id": "a", "history": hist}]}).encode())
     kw = dict(max_history_states=100, max_gap_s=2.0, bounds_margin_m=50.0)
     v4, v5 = intake(req, site, V4, **kw), intake(req, site, V5, **kw)  # type: ignore[arg-type]
-    assert v4.histories[0].yaw_rate[-1] == pytest.approx(np.polyfit(t[-5:], heading[-5:], 1)[0])
+    assert v4.histories[0].yaw_rate[-1] == pytest.approx((heading[-1] - heading[-2]) / (t[-1] - t[-2]))  # two points
     assert v5.histories[0].yaw_rate[-1] == pytest.approx(np.polyfit(t[-3:], heading[-3:], 1)[0])
-    assert v5.histories[0].yaw_rate[-1] > 1.5 * v4.histories[0].yaw_rate[-1]  # the shorter window lags less
     # a reported yaw rate is never replaced
     given = [{**s, "yaw_rate": 0.01} for s in hist]
     req2 = parse_request(json.dumps({"site_id": "demo-pit", "agents": [{"agent_id": "a", "history": given}]}).encode())
     np.testing.assert_allclose(intake(req2, site, V5, **kw).histories[0].yaw_rate, 0.01)  # type: ignore[arg-type]
-    h = resample(t, np.arange(n) * 4.0, np.zeros(n), heading, np.full(n, 8.0), derive_window_s=1.0,
-                 derive_min_states=3)
+    h = resample(t, 8.0 * t, np.zeros(len(t)), heading, np.full(len(t), 8.0), derive_window_s=2.0, derive_min_states=3)
     assert h.yaw_rate[-1] == pytest.approx(v5.histories[0].yaw_rate[-1])
 
 

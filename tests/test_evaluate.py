@@ -120,6 +120,12 @@ def test_feed_classes_share_windows_and_degrade(tdata: Path) -> None:
     assert len(v4["fleet"]) == len(v3["fleet"])
     off4 = np.hypot(*(v4["fleet"].arrays["pose"][:, :2] - v4["clean_2hz"].arrays["history"][:, -1, 1:3]).T)
     assert np.mean(off4) < 0.9 * np.mean(off3)
+    # a class of the caller's own: every history degraded by its mix, on the same windows
+    mixed = feed_class_sets(cols, sites, ["tee"], get_preset("cpu96v4"), classes=["clean_2hz", "mix"],
+                            workdir=tdata / "feedsx", extra={"mix": FeedMix(share=1.0, p_no_derivatives=1.0)})
+    assert mixed["mix"].arrays["degraded"].all() and len(mixed["mix"]) == len(v4["fleet"])
+    with pytest.raises(ValueError, match="unknown feed classes \\['mix'\\]"):
+        feed_class_sets(cols, sites, ["tee"], get_preset("cpu96v4"), classes=["mix"], workdir=tdata / "feedsy")
 
 
 def test_evaluate_writes_every_section(tdata: Path, tmp_path: Path) -> None:

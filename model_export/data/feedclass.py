@@ -46,18 +46,21 @@ def _keys(raw: RawSamples) -> list[tuple[str, int, int]]:
 
 def feed_class_sets(cols: dict[str, npt.NDArray[Any]], sites: dict[str, SiteMap], site_names: list[str],
                     spec: RasterSpec, classes: list[str] | None = None, seed: int = 0, workdir: Path | None = None,
-                    max_samples: int | None = None, stride_s: float = 1.0) -> dict[str, SampleSet]:
+                    max_samples: int | None = None, stride_s: float = 1.0,
+                    extra: dict[str, FeedMix] | None = None) -> dict[str, SampleSet]:
     """One :class:`SampleSet` per class of the windows of ``site_names`` in the tracks ``cols``, rendered under
-    ``workdir`` (a temporary folder if None: the memmaps live as long as the process). Same windows in each."""
+    ``workdir`` (a temporary folder if None: the memmaps live as long as the process). Same windows in each.
+    ``extra`` names more classes (a feed mix each, every history degraded by it when its share is 1)."""
+    known = {**FEED_CLASSES, **(extra or {})}
     names = classes or list(FEED_CLASSES)
-    unknown = sorted(set(names) - set(FEED_CLASSES))
+    unknown = sorted(set(names) - set(known))
     if unknown:
-        raise ValueError(f"unknown feed classes {unknown}; known: {list(FEED_CLASSES)}")
+        raise ValueError(f"unknown feed classes {unknown}; known: {list(known)}")
     keep = np.isin(np.asarray(cols["site_id"]).astype(str), site_names)
     part = {k: np.asarray(v)[keep] for k, v in cols.items()}
     raws: dict[str, RawSamples] = {}
     for name in names:
-        mix = FEED_CLASSES[name] or FeedMix()
+        mix = known[name] or FeedMix()
         cfg = ExtractConfig.for_spec(spec, feeds=mix, feed_seed=seed, stride_s=stride_s)
         raws[name] = extract_samples(part, cfg)
     common = set.intersection(*(set(_keys(r)) for r in raws.values()))
