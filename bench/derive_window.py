@@ -2,6 +2,7 @@
 
     python bench/derive_window.py [--data data/default] [--model models/default.pt] [--preset cpu96v5]
                                   [--windows 2.0:2,2.0:3,1.0:3,3.0:3] [--split test] [--samples 2000]
+                                  [--classes clean_2hz,no_derivatives,fleet,mix]
 
 Re-feeds the same windows of a built dataset's split at four input qualities (``clean_2hz``, ``no_derivatives``: 2 Hz
 without accel or yaw rate, ``fleet``: 1 Hz with noise and without them; :mod:`model_export.data.feedclass`; and
@@ -39,6 +40,7 @@ def main() -> int:
     ap.add_argument("--windows", default="2.0:2,2.0:3,1.0:3,3.0:3",
                     help="comma-separated derivations WINDOW_S[:MIN_STATES] (min states default 2)")
     ap.add_argument("--split", default="test")
+    ap.add_argument("--classes", default="clean_2hz,no_derivatives,fleet,mix", help="comma-separated feed classes")
     ap.add_argument("--samples", type=int, default=2000)
     args = ap.parse_args()
     sites = load_maps_dir(args.data / "maps")
@@ -51,7 +53,7 @@ def main() -> int:
         window, _, states = item.partition(":")
         window_s, min_states = float(window), int(states or 2)
         spec = base.model_copy(update={"derive_window_s": window_s, "derive_min_states": min_states})
-        sets = feed_class_sets(cols, sites, names, spec, classes=["clean_2hz", "no_derivatives", "fleet", "mix"],
+        sets = feed_class_sets(cols, sites, names, spec, classes=args.classes.split(","),
                                extra={"mix": FeedMix(share=1.0, p_no_derivatives=1.0)},
                                max_samples=args.samples)
         row = []

@@ -24,8 +24,8 @@ Two versions of the drawing (``RasterSpec.version``, part of the model file):
   centred on the pixel and aligned with the box (separable, closed form).
 
 The anchor (``RasterSpec.anchor``, part of the model file too): the image is centred on the newest reported
-position, or (presets ``*v3``, ``*v4``) on the dead-reckoned one (:func:`service.history.anchored`: of the grid
-states, or ``*v4`` of every reported state of the last 8 s), where the newest box is drawn as well. Every mode
+position, or (presets ``*v3``, ``*v4``, ``*v5``) on the dead-reckoned one (:func:`service.history.anchored`: of the grid
+states, or ``*v4`` and ``*v5`` of every reported state of the last 8 s), where the newest box is drawn as well. Every mode
 starts there, so the service and the sample builder take the agent frame's origin from the same function.
 
 The derivation (``RasterSpec.derive_window_s`` / ``derive_min_states``, part of the model file): how accel and yaw
@@ -152,7 +152,7 @@ PRESETS: dict[str, RasterSpec] = {
     # jittered or gappy 1 Hz feed's 2 s often holds only two: a two-point difference of a noisy course)
     "cpu96v5": _preset("cpu96v5", 96, 1.0, version=2, anchor="dead_reckoned_8s", derive_min_states=3),
 }
-DEFAULT_PRESET = "cpu96v4"
+DEFAULT_PRESET = "cpu96v5"
 
 
 def get_preset(name: str) -> RasterSpec:

@@ -137,7 +137,7 @@ class Settings(BaseSettings):
     stream_keep_s: float = Field(
         default=10.0, gt=0.0, le=600.0,
         description="Seconds of states the track buffer keeps per vehicle (the longest the model reads: 8 s for an "
-        "anchor that averages 8 s of reported states, raster presets *v4; 2.5 s of history otherwise; plus a margin), s.",
+        "anchor that averages 8 s of reported states, raster presets *v4 and *v5; 2.5 s of history otherwise; plus a margin), s.",
     )
     stream_max_points: int = Field(default=128, ge=2, le=10_000,
                                    description="Most states kept per streamed vehicle (10 s at 10 Hz fit).")
