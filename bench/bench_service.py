@@ -115,8 +115,7 @@ def bare_onnxruntime(model_path: Path, maps: Path, threads: int, seconds: float,
     site = load_maps_dir(maps)[site_id]
     spec = model.spec
     agents = agents[:32]
-    hists = [resample_states(a["history"], steps=spec.history_steps, step_s=spec.history_step_s, anchor=spec.anchor)
-             for a in agents]
+    hists = [resample_states(a["history"], **spec.resample_kwargs()) for a in agents]
     rasters = rasterize_batch(site, hists, [(9.0, 4.0)] * 32, spec)
     states = np.stack([h.state_vector for h in hists])
     out: dict[str, float] = {}

@@ -325,9 +325,8 @@ def intake(req: PredictRequest, site: SiteMap, spec: RasterSpec, *, max_history_
     for i, (agent, c) in enumerate(zip(req.agents, cols)):
         try:
             h = anchored(resample(c["t"], c["x"], c["y"], c["heading"], c["speed"], c["accel"], c["yaw_rate"],
-                                  steps=spec.history_steps, step_s=spec.history_step_s, max_gap_s=max_gap_s,
-                                  checked=checked[i], anchor=spec.anchor, reckoned=reckoned[i],
-                                  derive_window_s=spec.derive_window_s, derive_min_states=spec.derive_min_states),
+                                  max_gap_s=max_gap_s, checked=checked[i], reckoned=reckoned[i],
+                                  **spec.resample_kwargs()),
                          spec.anchor)
         except HistoryError as exc:
             loc: list[str | int] = ["body", "agents", i, "history"]

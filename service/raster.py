@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -95,6 +95,11 @@ class RasterSpec(BaseModel):
     def extent_ahead_m(self) -> float:
         """How far ahead of the agent the image reaches, metres."""
         return (self.size_px - self.agent_px[1]) * self.pixel_size_m
+
+    def resample_kwargs(self) -> dict[str, Any]:
+        """What :func:`service.history.resample` takes from this spec: the history grid, the anchor, the derivation."""
+        return {"steps": self.history_steps, "step_s": self.history_step_s, "anchor": self.anchor,
+                "derive_window_s": self.derive_window_s, "derive_min_states": self.derive_min_states}
 
     @property
     def origin_uv(self) -> tuple[float, float]:

@@ -208,8 +208,7 @@ def _synth_history(x: float, y: float, heading: float, speed: float, spec: Raste
     t = -back
     xs = x - speed * back * math.cos(heading)
     ys = y - speed * back * math.sin(heading)
-    return resample(t, xs, ys, np.full(n, heading), np.full(n, speed), steps=n, step_s=spec.history_step_s,
-                    anchor=spec.anchor)
+    return resample(t, xs, ys, np.full(n, heading), np.full(n, speed), **spec.resample_kwargs())
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -233,9 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         length, width = args.length_m, args.width_m
         if args.history:
             agent = json.loads(Path(args.history).read_text())
-            hist = resample_states(agent["history"], steps=spec.history_steps, step_s=spec.history_step_s,
-                                      anchor=spec.anchor, derive_window_s=spec.derive_window_s,
-                                      derive_min_states=spec.derive_min_states)
+            hist = resample_states(agent["history"], **spec.resample_kwargs())
             length = float(agent.get("length_m", length))
             width = float(agent.get("width_m", width))
         elif args.x is not None and args.y is not None:

@@ -91,8 +91,12 @@ class ExtractConfig:
     @classmethod
     def for_spec(cls, spec: RasterSpec, **kwargs: Any) -> "ExtractConfig":
         """A config whose history grid, anchor and derivation are the raster spec's; ``kwargs`` set the rest."""
-        return cls(history_steps=spec.history_steps, step_s=spec.history_step_s, anchor=spec.anchor,
-                   derive_window_s=spec.derive_window_s, derive_min_states=spec.derive_min_states, **kwargs)
+        return cls(history_steps=spec.history_steps, step_s=spec.history_step_s, **_sample_frame(spec), **kwargs)
+
+
+def _sample_frame(spec: RasterSpec) -> dict[str, Any]:
+    """The spec's settings that decide a sample's frame and inputs beyond its grid: the anchor and the derivation."""
+    return {"anchor": spec.anchor, "derive_window_s": spec.derive_window_s, "derive_min_states": spec.derive_min_states}
 
 
 def lookback_s(cfg: ExtractConfig, degraded: bool) -> float:
@@ -448,8 +452,7 @@ def build_samples(
     left-hand and pad-dominated sites too.
     """
     spec = get_preset(preset)
-    cfg = replace(cfg or ExtractConfig.for_spec(spec), anchor=spec.anchor, derive_window_s=spec.derive_window_s,
-                  derive_min_states=spec.derive_min_states)
+    cfg = replace(cfg, **_sample_frame(spec)) if cfg is not None else ExtractConfig.for_spec(spec)
     sites = load_maps_dir(maps_dir)
     raw = extract_samples(cols, cfg)
     unknown = sorted(set(raw.site_ids) - set(sites))
