@@ -11,7 +11,9 @@ it, the dead-reckoned one (:func:`anchored`): every history position carried for
 history's own speeds and headings, then averaged, which takes most GNSS noise out of a fleet feed's newest fix.
 ``dead_reckoned`` averages the states on the model grid (its 2.5 s); ``dead_reckoned_8s`` averages every reported
 state of the last 8 s instead (:data:`RAW_ANCHOR_WINDOWS_S`, computed by :func:`resample` from the raw states), which
-roughly doubles the independent fixes of a 1 Hz feed.
+roughly doubles the independent fixes of a 1 Hz feed. ``dead_reckoned_20s_w5s`` takes the reported states of the last
+20 s, each weighted by its age τ as 1 / (1 + (τ / 5 s)²) (:data:`RAW_ANCHOR_TAU_S`): more fixes than 8 s give, while
+the older ones, whose carried displacement has gathered more speed and heading error, count less.
 """
 
 from __future__ import annotations
@@ -31,10 +33,18 @@ DEFAULT_MAX_GAP_S = 2.0
 FIELDS = ("t", "x", "y", "heading", "speed", "accel", "yaw_rate")
 #: Where the agent frame is centred: the newest reported position, or the dead-reckoned mean (:func:`anchored`) of the
 #: grid states or of the reported states of a trailing window.
-Anchor = Literal["newest", "dead_reckoned", "dead_reckoned_8s"]
+Anchor = Literal["newest", "dead_reckoned", "dead_reckoned_8s", "dead_reckoned_20s_w5s"]
 ANCHORS: tuple[str, ...] = get_args(Anchor)
 #: Anchors averaged over the reported states themselves: anchor → trailing window in seconds before the newest state.
-RAW_ANCHOR_WINDOWS_S: dict[str, float] = {"dead_reckoned_8s": 8.0}
+RAW_ANCHOR_WINDOWS_S: dict[str, float] = {"dead_reckoned_8s": 8.0, "dead_reckoned_20s_w5s": 20.0}
+#: Raw-window anchors whose average is weighted by age: anchor → τ₀ in seconds, a state τ seconds older than the
+#: newest weighing 1 / (1 + (τ / τ₀)²). The others weigh every state of the window alike.
+RAW_ANCHOR_TAU_S: dict[str, float] = {"dead_reckoned_20s_w5s": 5.0}
+
+
+def raw_anchor_args(anchor: str) -> tuple[float, float | None]:
+    """(window_s, tau_s) of a raw-window anchor (:data:`RAW_ANCHOR_WINDOWS_S`, :data:`RAW_ANCHOR_TAU_S`)."""
+    return RAW_ANCHOR_WINDOWS_S[anchor], RAW_ANCHOR_TAU_S.get(anchor)
 
 
 class HistoryError(ValueError):
@@ -69,8 +79,9 @@ class ResampledHistory:
     #: None when not computed.
     reckoned_anchor: str | None = None
     reckoned_xy: tuple[float, float] | None = None
-    #: The newest reported state's weight in the origin: 1 as reported, 1 / states averaged once dead-reckoned (set
-    #: by :func:`resample` for a raw-window anchor, by :func:`anchored` for the grid's).
+    #: The newest reported state's weight in the origin: 1 as reported, 1 / states averaged once dead-reckoned (1 / the
+    #: weights' sum for an age-weighted one; set by :func:`resample` for a raw-window anchor, by :func:`anchored` for
+    #: the grid's).
     reckoned_newest_weight: float = 1.0
 
     def __len__(self) -> int:
@@ -252,7 +263,7 @@ def resample(
     max_gap_s: float = DEFAULT_MAX_GAP_S,
     checked: bool = False,
     anchor: str = "newest",
-    reckoned: tuple[float, float, int] | None = None,
+    reckoned: tuple[float, float, float] | None = None,
     derive_window_s: float = DERIVE_WINDOW_S,
     derive_min_states: int = DERIVE_MIN_STATES,
 ) -> ResampledHistory:
@@ -263,8 +274,8 @@ def resample(
     raster spec's ``derive_window_s`` / ``derive_min_states``). For a raw-window ``anchor``
     (:data:`RAW_ANCHOR_WINDOWS_S`) the dead-reckoned position of the reported states in its window is computed here,
     where they still are (:func:`dead_reckoned_raw`), for :func:`anchored` to use; the history itself is unchanged.
-    ``reckoned`` gives that (x_m, y_m, states used) when the caller computed it already, for many histories at once
-    (:func:`dead_reckoned_many`).
+    ``reckoned`` gives that (x_m, y_m, states used or their weights' sum) when the caller computed it already, for
+    many histories at once (:func:`dead_reckoned_many`).
     """
     if steps < 1 or not (step_s > 0 and math.isfinite(step_s)):
         raise ValueError(f"steps={steps!r} and step_s={step_s!r} must be ≥ 1 and > 0")
@@ -293,7 +304,7 @@ def resample(
     heading_grid = wrap_angle(interp(hh))
     origin: dict[str, object] = {}
     if anchor in RAW_ANCHOR_WINDOWS_S:
-        rx, ry, n_used = reckoned or dead_reckoned_raw(tt, xx, yy, hh, ss, RAW_ANCHOR_WINDOWS_S[anchor])
+        rx, ry, n_used = reckoned or dead_reckoned_raw(tt, xx, yy, hh, ss, *raw_anchor_args(anchor))
         origin = {"reckoned_anchor": anchor, "reckoned_xy": (rx, ry), "reckoned_newest_weight": 1.0 / n_used}
     elif anchor not in ANCHORS:
         raise ValueError(f"anchor {anchor!r} is not one of {ANCHORS}")
@@ -309,59 +320,86 @@ def resample(
     )
 
 
+def _age_weights(age_s: npt.NDArray[np.float64], tau_s: float | None) -> npt.NDArray[np.float64]:
+    """Each state's weight in a raw-window anchor: 1 / (1 + (age / τ₀)²), or 1 for every state without a τ₀."""
+    if tau_s is None:
+        return np.ones(age_s.shape[0])
+    return 1.0 / (1.0 + np.square(age_s / tau_s))
+
+
 def dead_reckoned_raw(t: npt.NDArray[np.float64], x: npt.NDArray[np.float64], y: npt.NDArray[np.float64],
-                      heading: npt.NDArray[np.float64], speed: npt.NDArray[np.float64], window_s: float
-                      ) -> tuple[float, float, int]:
+                      heading: npt.NDArray[np.float64], speed: npt.NDArray[np.float64], window_s: float,
+                      tau_s: float | None = None) -> tuple[float, float, float]:
     """(x_m, y_m, states used): the newest time's position from the reported states of the trailing ``window_s``
     (oldest first): each carried forward to the newest time by the reported speeds and headings (trapezoid between
     consecutive states), then averaged. As :func:`dead_reckoned_position` does on the grid, but every independent
     fix counts once: a 1 Hz feed's last 8 s give about 8 of them, its 2.5-s grid about 3. A systematic speed error of
-    b % moves the estimate along the path by about b % of the distance driven in half the window. One history of
-    :func:`dead_reckoned_many` (the same sums, for one history in fewer numpy calls)."""
+    b % moves the estimate along the path by about b % of the distance driven in half the window. With ``tau_s``
+    the mean is weighted by age (:func:`_age_weights`, the newest weighing 1) and the third member is the weights'
+    sum, so 1 / it is the newest state's share either way. One history of :func:`dead_reckoned_many` (the same sums,
+    for one history in fewer numpy calls)."""
     oldest = float(t[-1]) - window_s - 1e-9
     first = 0 if float(t[0]) >= oldest else int(np.searchsorted(t, oldest, side="left"))
     n = int(t.shape[0]) - first
     if n == 1:
-        return float(x[-1]), float(y[-1]), 1
-    kdt = np.arange(1.0, n) * np.diff(t[first:])  # (k + 1)·dt_k
-    w = np.zeros(n)
-    w[:-1] = kdt
-    w[1:] += kdt
-    carried = complex((speed[first:] * np.exp(1j * heading[first:])) @ w) / (2 * n)
-    return float(x[first:].sum()) / n + carried.real, float(y[first:].sum()) / n + carried.imag, n
+        return float(x[-1]), float(y[-1]), 1.0
+    w = _age_weights(float(t[-1]) - t[first:], tau_s)
+    total = float(w.sum())
+    # state i is carried over the steps i … n−2: step k (trapezoid (v_k + v_{k+1})·dt_k / 2) counts for the states
+    # 0 … k, with their weights' sum c_k
+    cdt = np.cumsum(w)[:-1] * np.diff(t[first:])  # c_k·dt_k
+    u = np.zeros(n)
+    u[:-1] = cdt
+    u[1:] += cdt
+    carried = complex((speed[first:] * np.exp(1j * heading[first:])) @ u) / (2 * total)
+    if tau_s is None:  # the plain mean, summed as it always was (bit for bit the same origins for older presets)
+        sx, sy = float(x[first:].sum()), float(y[first:].sum())
+    else:
+        sx, sy = float(x[first:] @ w), float(y[first:] @ w)
+    return sx / total + carried.real, sy / total + carried.imag, total
 
 
-def dead_reckoned_many(histories: Sequence[tuple[npt.NDArray[np.float64], ...]], window_s: float
-                       ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+def dead_reckoned_many(histories: Sequence[tuple[npt.NDArray[np.float64], ...]], window_s: float,
+                       tau_s: float | None = None
+                       ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """:func:`dead_reckoned_raw` of every history ``(t, x, y, heading, speed)`` (each non-empty, times increasing)
-    in one pass over their concatenation (a request's agents at once): (x_m, y_m, states used), one entry each.
+    in one pass over their concatenation (a request's agents at once): (x_m, y_m, states used or weights' sum), one
+    entry each.
 
-    A history's states 0 … n−1 in the window: state i is carried over the steps i … n−2, so step k (trapezoid
-    (v_k + v_{k+1})·dt_k / 2) counts for the k + 1 states 0 … k, and the mean carried displacement is
-    Σ_j v_j·(j·dt_{j−1} + (j+1)·dt_j) / (2n), velocities as complex numbers vx + i·vy (heading need not be unwrapped).
+    A history's states 0 … n−1 in the window, weights w_j (1 without ``tau_s``), c_k = w_0 + … + w_k: state i is
+    carried over the steps i … n−2, so step k (trapezoid (v_k + v_{k+1})·dt_k / 2) counts c_k times, and the weighted
+    mean carried displacement is Σ_j v_j·(c_{j−1}·dt_{j−1} + c_j·dt_j) / (2·c_{n−1}), velocities as complex numbers
+    vx + i·vy (heading need not be unwrapped).
     """
     if len(histories) == 1:  # one agent: the plain sums cost a third of the concatenation's
         t, x, y, hd, sp = histories[0][:5]
-        one = dead_reckoned_raw(t, x, y, hd, sp, window_s)
-        return np.array([one[0]]), np.array([one[1]]), np.array([one[2]], dtype=np.int64)
+        one = dead_reckoned_raw(t, x, y, hd, sp, window_s, tau_s)
+        return np.array([one[0]]), np.array([one[1]]), np.array([one[2]])
     lengths = np.array([h[0].shape[0] for h in histories], dtype=np.int64)
     t, x, y, hd, sp = (np.concatenate([h[c] for h in histories]).astype(np.float64, copy=False) for c in range(5))
     ends = np.cumsum(lengths)
     agent = np.repeat(np.arange(len(histories)), lengths)
-    keep = t >= (t[ends - 1] - window_s - 1e-9)[agent]
-    t, x, y, hd, sp, agent = t[keep], x[keep], y[keep], hd[keep], sp[keep], agent[keep]
+    t_newest = t[ends - 1][agent]
+    keep = t >= t_newest - window_s - 1e-9
+    t, x, y, hd, sp, agent, t_newest = t[keep], x[keep], y[keep], hd[keep], sp[keep], agent[keep], t_newest[keep]
     n = np.bincount(agent, minlength=len(histories))
     starts = np.concatenate([[0], np.cumsum(n)[:-1]])
-    j = np.arange(t.shape[0]) - starts[agent]  # each state's place in its own window
+    w = _age_weights(t_newest - t, tau_s)
+    csum = np.cumsum(w)
+    before = np.concatenate([[0.0], csum])[starts]  # the weights of the histories before each one
+    c = csum - before[agent]  # c_j within each history
+    total = c[starts + n - 1]
     dt = np.zeros(t.shape[0])
     dt[:-1] = np.diff(t)
     dt[(starts + n - 1)] = 0.0  # no step after a history's newest state
-    w = (j + 1) * dt
-    w[1:] += j[1:] * dt[:-1]  # j·dt_{j−1}: 0 at each history's first state, where j = 0
+    u = c * dt
+    first = np.zeros(t.shape[0], dtype=bool)
+    first[starts] = True
+    u[1:] += np.where(first[1:], 0.0, c[:-1] * dt[:-1])  # c_{j−1}·dt_{j−1}: none at each history's first state
     v = sp * np.exp(1j * hd)
-    carried = np.add.reduceat(v * w, starts) / (2 * n)
-    return (np.add.reduceat(x, starts) / n + carried.real, np.add.reduceat(y, starts) / n + carried.imag,
-            n.astype(np.int64))
+    carried = np.add.reduceat(v * u, starts) / (2 * total)
+    return (np.add.reduceat(x * w, starts) / total + carried.real, np.add.reduceat(y * w, starts) / total + carried.imag,
+            total)
 
 
 def dead_reckoned_position(h: ResampledHistory) -> tuple[float, float]:

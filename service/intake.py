@@ -36,6 +36,7 @@ from service.history import (
     anchored,
     dead_reckoned_many,
     plausible_many,
+    raw_anchor_args,
     resample,
 )
 from service.maps import SiteMap
@@ -317,10 +318,10 @@ def intake(req: PredictRequest, site: SiteMap, spec: RasterSpec, *, max_history_
     sizes: list[tuple[float, float]] = []
     warnings: list[list[dict[str, str]]] = []
     checked = plausible_many(cols, max_gap_s).tolist()  # every agent's checks at once; a failing one is named below
-    reckoned: list[tuple[float, float, int] | None] = [None] * len(cols)
+    reckoned: list[tuple[float, float, float] | None] = [None] * len(cols)
     if spec.anchor in RAW_ANCHOR_WINDOWS_S and all(checked):  # the raw-window origins of all agents at once too
         rx, ry, rn = dead_reckoned_many([(c["t"], c["x"], c["y"], c["heading"], c["speed"]) for c in cols],
-                                        RAW_ANCHOR_WINDOWS_S[spec.anchor])
+                                        *raw_anchor_args(spec.anchor))
         reckoned = list(zip(rx.tolist(), ry.tolist(), rn.tolist()))
     for i, (agent, c) in enumerate(zip(req.agents, cols)):
         try:

@@ -24,8 +24,9 @@ Two versions of the drawing (``RasterSpec.version``, part of the model file):
   centred on the pixel and aligned with the box (separable, closed form).
 
 The anchor (``RasterSpec.anchor``, part of the model file too): the image is centred on the newest reported
-position, or (presets ``*v3``, ``*v4``, ``*v5``) on the dead-reckoned one (:func:`service.history.anchored`: of the grid
-states, or ``*v4`` and ``*v5`` of every reported state of the last 8 s), where the newest box is drawn as well. Every mode
+position, or (presets ``*v3`` to ``*v6``) on the dead-reckoned one (:func:`service.history.anchored`: of the grid
+states, ``*v4`` and ``*v5`` of every reported state of the last 8 s, ``*v6`` of the last 20 s weighted by age), where the
+newest box is drawn as well. Every mode
 starts there, so the service and the sample builder take the agent frame's origin from the same function.
 
 The derivation (``RasterSpec.derive_window_s`` / ``derive_min_states``, part of the model file): how accel and yaw
@@ -73,7 +74,9 @@ class RasterSpec(BaseModel):
         description="The agent frame's origin (raster centre, start of every mode): 'newest' = the newest reported "
                     "position; 'dead_reckoned' = every history grid position carried forward to the newest time by "
                     "the history's speeds and headings, averaged (service.history.anchored); 'dead_reckoned_8s' = "
-                    "the same over every reported state of the last 8 s. Heading is the newest reported either way.")
+                    "the same over every reported state of the last 8 s; 'dead_reckoned_20s_w5s' = over those of the "
+                    "last 20 s, a state tau seconds old weighted 1 / (1 + (tau / 5 s)^2). Heading is the newest "
+                    "reported either way.")
     derive_window_s: float = Field(
         default=DERIVE_WINDOW_S, gt=0.0, le=10.0,
         description="Accel / yaw rate a feed omits are derived as the least-squares slope of speed / heading over "
@@ -156,8 +159,11 @@ PRESETS: dict[str, RasterSpec] = {
     # version 5: version 4 with omitted accel / yaw rate derived over 2 s widened to at least 3 reported states (a
     # jittered or gappy 1 Hz feed's 2 s often holds only two: a two-point difference of a noisy course)
     "cpu96v5": _preset("cpu96v5", 96, 1.0, version=2, anchor="dead_reckoned_8s", derive_min_states=3),
+    # version 6: version 5 centred on the dead-reckoned mean of the reported states of the last 20 s, weighted by age
+    # (a 1 Hz feed's origin error −7 to −11 %: service.history.RAW_ANCHOR_TAU_S)
+    "cpu96v6": _preset("cpu96v6", 96, 1.0, version=2, anchor="dead_reckoned_20s_w5s", derive_min_states=3),
 }
-DEFAULT_PRESET = "cpu96v5"
+DEFAULT_PRESET = "cpu96v6"
 
 
 def get_preset(name: str) -> RasterSpec:

@@ -135,12 +135,13 @@ class Settings(BaseSettings):
 
     # ---- streamed positions (service/streams.py)
     stream_keep_s: float = Field(
-        default=10.0, gt=0.0, le=600.0,
-        description="Seconds of states the track buffer keeps per vehicle (the longest the model reads: 8 s for an "
-        "anchor that averages 8 s of reported states, raster presets *v4 and *v5; 2.5 s of history otherwise; plus a margin), s.",
+        default=22.0, gt=0.0, le=600.0,
+        description="Seconds of states the track buffer keeps per vehicle (the longest the model reads: 20 s for an "
+        "anchor that averages 20 s of reported states, raster preset *v6; 8 s for presets *v4 and *v5; 2.5 s of "
+        "history otherwise; plus a margin), s.",
     )
-    stream_max_points: int = Field(default=128, ge=2, le=10_000,
-                                   description="Most states kept per streamed vehicle (10 s at 10 Hz fit).")
+    stream_max_points: int = Field(default=256, ge=2, le=10_000,
+                                   description="Most states kept per streamed vehicle (22 s at 10 Hz fit).")
     stream_ttl_s: float = Field(
         default=10.0, gt=0.0, le=86_400.0,
         description="A streamed vehicle without an update for this long (wall clock) is no longer live and is dropped, s.",

@@ -47,8 +47,8 @@ MIN_COURSE_M = 1.0  # positions closer than this give no course (GNSS noise at a
 
 @dataclass(frozen=True)
 class StreamConfig:
-    keep_s: float = 10.0
-    max_points: int = 128
+    keep_s: float = 22.0
+    max_points: int = 256
     ttl_s: float = 10.0
     max_vehicles: int = 256
 

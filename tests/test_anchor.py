@@ -323,3 +323,49 @@ def test_many_histories_reckoned_at_once_agree_with_each_alone() -> None:
         assert dead_reckoned_raw(t, x, y, hd, sp, 8.0) == pytest.approx(want, abs=1e-9)
     one = dead_reckoned_many(hists[3:4], 8.0)
     assert (one[0][0], one[1][0]) == pytest.approx((xs[3], ys[3]), abs=1e-9)
+
+
+def test_age_weighted_anchor_agrees_with_the_weighted_mean_written_out() -> None:
+    """``dead_reckoned_20s_w5s`` (preset cpu96v6): each reported state of the last 20 s carried forward, weighted
+    1 / (1 + (age / 5 s)²); many histories at once as each alone; the newest state's share is 1 / the weights' sum."""
+    from service.history import RAW_ANCHOR_TAU_S, RAW_ANCHOR_WINDOWS_S, dead_reckoned_many, dead_reckoned_raw
+
+    assert get_preset("cpu96v6").anchor == "dead_reckoned_20s_w5s"
+    assert (RAW_ANCHOR_WINDOWS_S["dead_reckoned_20s_w5s"], RAW_ANCHOR_TAU_S["dead_reckoned_20s_w5s"]) == (20.0, 5.0)
+    rng = np.random.default_rng(8)
+    hists = []
+    for n in (1, 2, 7, 40, 300, 4):
+        t = np.cumsum(rng.uniform(0.05, 1.0, n))
+        hists.append((t, rng.normal(0, 50, n), rng.normal(0, 50, n), rng.uniform(-9, 9, n), rng.uniform(0, 12, n)))
+    xs, ys, ws = dead_reckoned_many(hists, 20.0, 5.0)
+    for k, (t, x, y, hd, sp) in enumerate(hists):
+        first = int(np.searchsorted(t, t[-1] - 20.0 - 1e-9))
+        vx, vy = sp * np.cos(hd), sp * np.sin(hd)
+        w = 1.0 / (1.0 + ((t[-1] - t[first:]) / 5.0) ** 2)
+        cx = [sum(0.5 * (vx[i] + vx[i + 1]) * (t[i + 1] - t[i]) for i in range(j, len(t) - 1)) for j in range(first, len(t))]
+        cy = [sum(0.5 * (vy[i] + vy[i + 1]) * (t[i + 1] - t[i]) for i in range(j, len(t) - 1)) for j in range(first, len(t))]
+        want = ((w @ (x[first:] + cx)) / w.sum(), (w @ (y[first:] + cy)) / w.sum(), w.sum())
+        assert (xs[k], ys[k], ws[k]) == pytest.approx(want, abs=1e-9)
+        assert dead_reckoned_raw(t, x, y, hd, sp, 20.0, 5.0) == pytest.approx(want, abs=1e-9)
+    h = resample(*hists[3], anchor="dead_reckoned_20s_w5s")
+    assert h.reckoned_newest_weight == pytest.approx(1 / ws[3])
+    assert anchored(h, "dead_reckoned_20s_w5s").newest_pose[:2] == pytest.approx((xs[3], ys[3]), abs=1e-9)
+
+
+def test_age_weighted_anchor_is_closer_than_the_8s_mean_on_a_noisy_1hz_feed() -> None:
+    """On a 1 Hz feed with 1 m of noise, a heading error of 0.02 rad and a speed error of 0.2 m/s, 20 s weighted by
+    age land nearer the truth than the plain mean of 8 s (more fixes; the old ones' carried error counts less), and
+    a clean 10 Hz history still gives its newest position back."""
+    from service.history import dead_reckoned_raw
+
+    rng = np.random.default_rng(9)
+    t, x, y, hd, sp, truth = _feed(30.0, 10.0, 0.0, rng)
+    assert math.dist(dead_reckoned_raw(t, x, y, hd, sp, 20.0, 5.0)[:2], truth) < 0.02
+    e8, e20 = [], []
+    for _ in range(400):
+        t, x, y, hd, sp, truth = _feed(25.0, 1.0, 1.0, rng, yaw_rate=float(rng.uniform(-0.1, 0.1)) or 0.01)
+        hd = hd + rng.normal(0, 0.02, len(t))
+        sp = sp + rng.normal(0, 0.2, len(t))
+        e8.append(math.dist(dead_reckoned_raw(t, x, y, hd, sp, 8.0)[:2], truth))
+        e20.append(math.dist(dead_reckoned_raw(t, x, y, hd, sp, 20.0, 5.0)[:2], truth))
+    assert np.mean(e20) < 0.96 * np.mean(e8)  # 0.500 against 0.535 m with this seed
