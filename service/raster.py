@@ -160,7 +160,7 @@ PRESETS: dict[str, RasterSpec] = {
     # jittered or gappy 1 Hz feed's 2 s often holds only two: a two-point difference of a noisy course)
     "cpu96v5": _preset("cpu96v5", 96, 1.0, version=2, anchor="dead_reckoned_8s", derive_min_states=3),
     # version 6: version 5 centred on the dead-reckoned mean of the reported states of the last 20 s, weighted by age
-    # (a 1 Hz feed's origin error −7 to −11 %: service.history.RAW_ANCHOR_TAU_S)
+    # (origin error −8 % on the 1 Hz fleet feed, −11 % on the training mix: bench/anchor_window.py)
     "cpu96v6": _preset("cpu96v6", 96, 1.0, version=2, anchor="dead_reckoned_20s_w5s", derive_min_states=3),
 }
 DEFAULT_PRESET = "cpu96v6"
