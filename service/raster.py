@@ -25,14 +25,14 @@ Two versions of the drawing (``RasterSpec.version``, part of the model file):
 
 The anchor (``RasterSpec.anchor``, part of the model file too): the image is centred on the newest reported
 position, or (presets ``*v3`` to ``*v6``) on the dead-reckoned one (:func:`service.history.anchored`: of the grid
-states, ``*v4`` and ``*v5`` of every reported state of the last 8 s, ``*v6`` of the last 20 s weighted by age), where the
-newest box is drawn as well. Every mode
-starts there, so the service and the sample builder take the agent frame's origin from the same function.
+states, ``*v4`` and ``*v5`` of every reported state of the last 8 s, ``*v6`` of the last 20 s weighted by age), where
+the newest box is drawn as well. Every mode starts there, so the service and the sample builder take the agent
+frame's origin from the same function.
 
 The derivation (``RasterSpec.derive_window_s`` / ``derive_min_states``, part of the model file): how accel and yaw
 rate a feed omits are derived (:func:`service.history.resample`): the least-squares slope over the last 2 s of
-reported states, at least 2 of them, or (preset ``cpu96v5``) at least 3, so a jittered 1 Hz feed never falls back
-to a two-point difference.
+reported states, at least 2 of them, or (presets ``cpu96v5``, ``cpu96v6``) at least 3, so a jittered 1 Hz feed never
+falls back to a two-point difference.
 """
 
 from __future__ import annotations

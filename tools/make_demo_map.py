@@ -37,12 +37,22 @@ def _to_lonlat(geom: Polygon, proj: SiteProjection) -> dict:
     return {"type": "MultiPolygon", "coordinates": out}
 
 
+def centreline_y(x_m: np.ndarray) -> np.ndarray:
+    """The main road's centreline, site frame: y metres at x metres."""
+    return 12 * np.sin(x_m / 90.0)
+
+
+def centreline_heading(x_m: np.ndarray) -> np.ndarray:
+    """The main road's direction eastwards at x metres, rad CCW from east."""
+    return np.arctan2(12.0 / 90.0 * np.cos(x_m / 90.0), 1.0)
+
+
 def build() -> dict:
     proj = SiteProjection(*ORIGIN)
     xs = np.linspace(-320, 260, 300)
-    main = LineString(np.stack([xs, 12 * np.sin(xs / 90.0)], axis=1))
+    main = LineString(np.stack([xs, centreline_y(xs)], axis=1))
     road = main.buffer(10.0, cap_style="flat")
-    wide = LineString(np.stack([np.linspace(-220, -120, 50), 12 * np.sin(np.linspace(-220, -120, 50) / 90.0)], 1))
+    wide = LineString(np.stack([np.linspace(-220, -120, 50), centreline_y(np.linspace(-220, -120, 50))], 1))
     road = road.union(wide.buffer(17.0))
     branch = LineString([(40, 0), (45, 80), (60, 160), (70, 230)]).buffer(6.5, cap_style="flat")
     junction = Point(40, 5).buffer(18.0)
@@ -51,7 +61,7 @@ def build() -> dict:
     west_end = Point(-320, -8).buffer(30.0)
     drivable = shapely.unary_union([road, branch, junction, load_pad, dump_pad, west_end]).simplify(0.2)
     bx = np.linspace(-200, -140, 30)
-    berm = LineString(np.stack([bx, 12 * np.sin(bx / 90.0)], axis=1)).buffer(2.5)
+    berm = LineString(np.stack([bx, centreline_y(bx)], axis=1)).buffer(2.5)
     stockpile = Point(300, 5).buffer(9.0)
     feats = [
         {"type": "Feature", "properties": {"class": "drivable", "name": "haul roads and pads"}, "geometry": _to_lonlat(drivable, proj)},

@@ -20,10 +20,13 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from fastapi.testclient import TestClient  # noqa: E402
+from make_demo_map import centreline_heading, centreline_y  # noqa: E402  (tools/, the script's own folder)
 
 from service.api.main import create_app  # noqa: E402
 from service.settings import Settings  # noqa: E402
@@ -34,7 +37,7 @@ T0 = 1765600000.0
 
 def road(x_m: float) -> tuple[float, float, float]:
     """(x, y, heading eastwards) on the demo pit's main road centreline (``tools/make_demo_map.py``), site frame."""
-    return x_m, 12.0 * math.sin(x_m / 90.0), math.atan2(12.0 / 90.0 * math.cos(x_m / 90.0), 1.0)
+    return x_m, float(centreline_y(np.float64(x_m))), float(centreline_heading(np.float64(x_m)))
 
 
 def fixes(agent_id: str, vehicle_type: str, x_end_m: float, speed_mps: float, westwards: bool = False,
