@@ -7,7 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from model_export.evaluation.baselines import EKFParams, constant_velocity, ctra_step, ekf_ctra, ekf_filter
+from model_export.evaluation.baselines import (
+    EKFParams,
+    constant_turn_rate,
+    constant_velocity,
+    ctra_step,
+    ekf_ctra,
+    ekf_filter,
+)
 from service.geometry import agent_to_site
 
 H, STEP = 12, 0.5
@@ -49,6 +56,22 @@ def test_constant_velocity_uses_pose_as_agent_frame() -> None:
     out = constant_velocity(hist, pose)
     np.testing.assert_allclose(out[0, 0, :, 0], 0.0, atol=1e-9)
     np.testing.assert_allclose(out[0, 0, :, 1], -2.0 * T_FUT, atol=1e-9)
+
+
+def test_cv_and_ctrv_start_at_the_frame_origin_not_the_newest_fix() -> None:
+    # a dead-reckoned origin 1.5 m beside a noisy newest fix: both extrapolations start at the origin, so at the
+    # origin the answer is (0, 0) plus the motion, whatever the fix says
+    v, w = 4.0, 0.15
+    hist = arc_history(v=v, w=w, th0=0.3, x0=10.0, y0=20.0)[None]
+    pose = np.array([[10.0 + 1.2, 20.0 - 0.9, 0.3]])
+    cv = constant_velocity(hist, pose)
+    np.testing.assert_allclose(cv[0, 0, :, 0], v * T_FUT, atol=1e-9)
+    np.testing.assert_allclose(cv[0, 0, :, 1], 0.0, atol=1e-9)
+    tr = constant_turn_rate(hist, pose)
+    exact = np.stack([v / w * np.sin(w * T_FUT), v / w * (1 - np.cos(w * T_FUT))], axis=-1)
+    np.testing.assert_allclose(tr[0, 0], exact, atol=0.05)
+    # without a pose the newest state is the origin, as before
+    np.testing.assert_allclose(constant_turn_rate(hist)[0, 0], exact, atol=0.05)
 
 
 def test_ekf_exact_on_circular_arc() -> None:

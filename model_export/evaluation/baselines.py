@@ -109,9 +109,12 @@ def constant_velocity(
     horizon_steps: int = 12,
     step_s: float = 0.5,
 ) -> FloatArray:
-    """Constant speed along the newest heading. history (N, k, 7) → (N, 1, H, 2) agent frame, m.
+    """Constant speed along the newest heading, from the agent frame's origin. history (N, k, 7) → (N, 1, H, 2)
+    agent frame, m.
 
-    Negative measured speeds are treated as 0.
+    Negative measured speeds are treated as 0. The extrapolation starts where the frame's origin puts the vehicle
+    (``pose``, else the newest state): for a dead-reckoned anchor that is the service's own estimate of the position
+    now, nearer the truth on a noisy feed than the newest fix, and where the model's answers start too.
     """
     _check_horizon(horizon_steps, step_s)
     h = _check_history(history)
@@ -120,8 +123,8 @@ def constant_velocity(
     t = step_s * np.arange(1, horizon_steps + 1, dtype=np.float64)  # (H,)
     v = np.maximum(newest[:, HV], 0.0)
     d = v[:, None] * t[None, :]  # (N, H)
-    xs = newest[:, None, HX] + d * np.cos(newest[:, None, HTH])
-    ys = newest[:, None, HY] + d * np.sin(newest[:, None, HTH])
+    xs = origin[:, None, 0] + d * np.cos(newest[:, None, HTH])
+    ys = origin[:, None, 1] + d * np.sin(newest[:, None, HTH])
     return _to_agent(np.stack([xs, ys], axis=-1), origin)
 
 
@@ -132,13 +135,14 @@ def constant_turn_rate(
     step_s: float = 0.5,
 ) -> FloatArray:
     """Constant turn rate and velocity (CTRV) from the newest state's speed and yaw rate (a missing yaw rate
-    counts as 0). history (N, k, 7) → (N, 1, H, 2) agent frame, m."""
+    counts as 0), starting at the agent frame's origin as :func:`constant_velocity` does. history (N, k, 7) →
+    (N, 1, H, 2) agent frame, m."""
     _check_horizon(horizon_steps, step_s)
     h = _check_history(history)
     newest = _newest_valid(h)
     origin = _origin(h, pose)
     s = np.zeros((len(h), NX))
-    s[:, X], s[:, Y], s[:, TH] = newest[:, HX], newest[:, HY], newest[:, HTH]
+    s[:, X], s[:, Y], s[:, TH] = origin[:, 0], origin[:, 1], newest[:, HTH]
     s[:, V] = np.maximum(newest[:, HV], 0.0)
     s[:, W] = np.nan_to_num(newest[:, HW])
     xy = ctra_rollout(s, step_s * np.arange(1, horizon_steps + 1, dtype=np.float64))
