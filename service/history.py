@@ -223,6 +223,9 @@ def _unwrap(heading: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
 #: ``RasterSpec.derive_window_s``); a raster spec names its own, since the derivation is part of what the model sees.
 DERIVE_WINDOW_S = 2.0
 DERIVE_MIN_STATES = 2
+#: The adaptive derivation's confidence factor (``RasterSpec.derive_gamma``): the shorter window's slope is taken
+#: where it differs from the longer one's by more than this × the sum of their standard errors.
+DERIVE_GAMMA = 2.0
 
 
 def _derive(values: npt.NDArray[np.float64], t: npt.NDArray[np.float64], window_s: float = DERIVE_WINDOW_S,
@@ -231,13 +234,22 @@ def _derive(values: npt.NDArray[np.float64], t: npt.NDArray[np.float64], window_
     ``min_states`` states where the history has them (≥ 2; the first state: the slope to the next one). Every
     window at once, as rows of a masked (n, longest window) matrix, in time and value relative to the window's
     newest state (the slope is the same; epoch-second times keep their digits)."""
-    n = values.shape[0]
+    return _slopes(values, t, (window_s,), min_states)[0][0]
+
+
+def _slopes(values: npt.NDArray[np.float64], t: npt.NDArray[np.float64], windows_s: Sequence[float], min_states: int,
+            rows: npt.NDArray[np.int64] | None = None) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """(slope, Σ(t − t̄)²), each (len(windows_s), len(rows)): :func:`_derive`'s slope at each state of ``rows``
+    (default: every state) for each window, all in one masked matrix; the second gives a slope's standard error
+    σ / √Σ(t − t̄)² for values with independent noise of σ."""
+    n, w = values.shape[0], len(windows_s)
+    i = np.arange(n) if rows is None else rows
     if n < 2:
-        return np.zeros_like(values)
-    i = np.arange(n)
-    first = np.maximum(np.minimum(np.searchsorted(t, t - window_s - 1e-9, side="left"), i - max(min_states, 2) + 1), 0)
-    first[0] = 0
-    last = np.maximum(i, 1)  # inclusive: the first state's window is states 0 and 1
+        return np.zeros((w, len(i))), np.full((w, len(i)), np.inf)
+    starts = [np.searchsorted(t, t[i] - window_s - 1e-9, side="left") for window_s in windows_s]
+    first = np.maximum(np.minimum(np.concatenate(starts), np.tile(i, w) - max(min_states, 2) + 1), 0)
+    first[np.tile(i, w) == 0] = 0
+    last = np.tile(np.maximum(i, 1), w)  # inclusive: the first state's window is states 0 and 1
     length = last - first + 1
     col = np.arange(int(length.max()))
     mask = col[None, :] < length[:, None]
@@ -246,7 +258,53 @@ def _derive(values: npt.NDArray[np.float64], t: npt.NDArray[np.float64], window_
     vv = np.where(mask, values[idx] - values[last][:, None], 0.0)
     dt = np.where(mask, tt - (tt.sum(axis=1) / length)[:, None], 0.0)
     dv = vv - (vv.sum(axis=1) / length)[:, None]
-    return np.asarray((dt * dv).sum(axis=1) / (dt * dt).sum(axis=1), dtype=np.float64)
+    sxx = (dt * dt).sum(axis=1)
+    slope = np.asarray((dt * dv).sum(axis=1) / sxx, dtype=np.float64)
+    return slope.reshape(w, len(i)), np.asarray(sxx, dtype=np.float64).reshape(w, len(i))
+
+
+def _scatter(values: npt.NDArray[np.float64], t: npt.NDArray[np.float64]) -> float:
+    """A robust estimate of the values' own noise σ: each inner state against the straight line through its two
+    neighbours, scaled to one state's noise (÷ √(1 + a² + (1 − a)²) for the interpolation weights a, 1 − a), the
+    median absolute residual × 1.4826 (σ of a normal). NaN with fewer than five states. A smooth signal's curvature
+    adds a little (a yaw acceleration of 0.1 rad/s² about 0.006 rad at 2 Hz, nothing at 10 Hz)."""
+    if values.shape[0] < 5:
+        return float("nan")
+    a = (t[2:] - t[1:-1]) / (t[2:] - t[:-2])
+    r = np.abs(values[1:-1] - (a * values[:-2] + (1.0 - a) * values[2:])) / np.sqrt(1.0 + a * a + (1.0 - a) ** 2)
+    m = r.shape[0] // 2  # the median as np.median takes it (the middle one, or the mean of the middle two), faster
+    if r.shape[0] % 2:
+        return float(1.4826 * np.partition(r, m)[m])
+    lo_hi = np.partition(r, (m - 1, m))
+    return float(1.4826 * ((lo_hi[m - 1] + lo_hi[m]) / 2.0))
+
+
+def _derive_adaptive(values: npt.NDArray[np.float64], t: npt.NDArray[np.float64], window_s: float,
+                     short_window_s: float, min_states: int, gamma: float = DERIVE_GAMMA,
+                     from_index: int = 0) -> npt.NDArray[np.float64]:
+    """:func:`_derive` over ``window_s``, except at the states where the slope over ``short_window_s`` disagrees
+    with it by more than ``gamma`` × the sum of the two slopes' standard errors, which take the short one (the rule
+    of the intersection of confidence intervals, for two nested windows: the long window's lag is then larger than
+    its lower noise is worth). The noise σ is the history's own (:func:`_scatter`, over every state); without an
+    estimate (fewer than five states) every state keeps the long window. A precise feed (RTK positions, course to a
+    few mrad) so gets a 1-s slope through a turn's onset, a noisy one the 2-s slope; at 1 Hz both windows hold the
+    same three states. Only the states from ``from_index`` on are derived (the resampler's grid reads no earlier
+    one); the earlier ones are NaN."""
+    sigma = _scatter(values, t)
+    if not math.isfinite(sigma):
+        return _derive(values, t, window_s, min_states)
+    n = values.shape[0]
+    rows = np.arange(min(max(from_index, 0), n - 1), n)
+    out = np.full(n, np.nan)
+    starts = [np.searchsorted(t, t[rows] - w - 1e-9, side="left") for w in (window_s, short_window_s)]
+    floor = rows - max(min_states, 2) + 1
+    if np.array_equal(np.minimum(starts[0], floor), np.minimum(starts[1], floor)):  # the same states (a 1 Hz feed)
+        out[rows] = _slopes(values, t, (window_s,), min_states, rows)[0][0]
+        return out
+    (b_long, b_short), (sxx_long, sxx_short) = _slopes(values, t, (window_s, short_window_s), min_states, rows)
+    se = sigma * (1.0 / np.sqrt(sxx_short) + 1.0 / np.sqrt(sxx_long))  # Σ(t − t̄)² > 0: every window holds 2 times
+    out[rows] = np.where(np.abs(b_short - b_long) > gamma * se, b_short, b_long)
+    return out
 
 
 def resample(
@@ -266,12 +324,15 @@ def resample(
     reckoned: tuple[float, float, float] | None = None,
     derive_window_s: float = DERIVE_WINDOW_S,
     derive_min_states: int = DERIVE_MIN_STATES,
+    derive_short_window_s: float | None = None,
+    derive_gamma: float = DERIVE_GAMMA,
 ) -> ResampledHistory:
     """Validate (unless ``checked``: :func:`plausible_many` passed it), then resample onto ``t_newest − K·step_s`` for K = steps−1 … 0 (only K within the history).
 
     NaN in ``accel`` / ``yaw_rate`` (or ``None``) is filled from the raw states: the slope of speed / unwrapped
     heading over the trailing ``derive_window_s`` and at least ``derive_min_states`` states (:func:`_derive`; the
-    raster spec's ``derive_window_s`` / ``derive_min_states``). For a raw-window ``anchor``
+    raster spec's ``derive_window_s`` / ``derive_min_states``), or with ``derive_short_window_s`` the adaptive
+    choice between it and that shorter window (:func:`_derive_adaptive`, ``derive_gamma``). For a raw-window ``anchor``
     (:data:`RAW_ANCHOR_WINDOWS_S`) the dead-reckoned position of the reported states in its window is computed here,
     where they still are (:func:`dead_reckoned_raw`), for :func:`anchored` to use; the history itself is unchanged.
     ``reckoned`` gives that (x_m, y_m, states used or their weights' sum) when the caller computed it already, for
@@ -289,17 +350,24 @@ def resample(
     n = tt.shape[0]
     aa = np.full(n, np.nan) if accel is None else np.asarray(accel, dtype=np.float64).copy()
     ww = np.full(n, np.nan) if yaw_rate is None else np.asarray(yaw_rate, dtype=np.float64).copy()
-    if np.isnan(aa).any():
-        d = _derive(ss, tt, derive_window_s, derive_min_states)
-        aa = np.where(np.isnan(aa), d, aa)
-    if np.isnan(ww).any():
-        d = _derive(hh, tt, derive_window_s, derive_min_states)
-        ww = np.where(np.isnan(ww), d, ww)
     # Grid points inside [t_first, t_newest], tolerance 1 ms so 10 Hz input hits a 0.5 s grid exactly.
     span = tt[-1] - tt[0]
     k_avail = min(steps - 1, int(math.floor(span / step_s + 1e-3)))
     grid = tt[-1] - step_s * np.arange(k_avail, -1, -1, dtype=np.float64)
     grid[0] = max(grid[0], tt[0])
+    # the grid reads the states from the one at or before its oldest point on (np.interp's neighbours)
+    grid_from = int(np.searchsorted(tt, grid[0], side="right")) - 1
+
+    def derived(v: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        if derive_short_window_s is None:
+            return _derive(v, tt, derive_window_s, derive_min_states)
+        return _derive_adaptive(v, tt, derive_window_s, derive_short_window_s, derive_min_states, derive_gamma,
+                                from_index=grid_from)
+
+    if np.isnan(aa).any():
+        aa = np.where(np.isnan(aa), derived(ss), aa)
+    if np.isnan(ww).any():
+        ww = np.where(np.isnan(ww), derived(hh), ww)
     interp = lambda v: np.interp(grid, tt, v)  # noqa: E731
     heading_grid = wrap_angle(interp(hh))
     origin: dict[str, object] = {}

@@ -24,15 +24,16 @@ Two versions of the drawing (``RasterSpec.version``, part of the model file):
   centred on the pixel and aligned with the box (separable, closed form).
 
 The anchor (``RasterSpec.anchor``, part of the model file too): the image is centred on the newest reported
-position, or (presets ``*v3`` to ``*v6``) on the dead-reckoned one (:func:`service.history.anchored`: of the grid
-states, ``*v4`` and ``*v5`` of every reported state of the last 8 s, ``*v6`` of the last 20 s weighted by age), where
+position, or (presets ``*v3`` to ``*v7``) on the dead-reckoned one (:func:`service.history.anchored`: of the grid
+states, ``*v4`` and ``*v5`` of every reported state of the last 8 s, ``*v6`` and ``*v7`` of the last 20 s weighted by age), where
 the newest box is drawn as well. Every mode starts there, so the service and the sample builder take the agent
 frame's origin from the same function.
 
-The derivation (``RasterSpec.derive_window_s`` / ``derive_min_states``, part of the model file): how accel and yaw
-rate a feed omits are derived (:func:`service.history.resample`): the least-squares slope over the last 2 s of
-reported states, at least 2 of them, or (presets ``cpu96v5``, ``cpu96v6``) at least 3, so a jittered 1 Hz feed never
-falls back to a two-point difference.
+The derivation (``RasterSpec.derive_window_s`` / ``derive_min_states`` / ``derive_short_window_s``, part of the model
+file): how accel and yaw rate a feed omits are derived (:func:`service.history.resample`): the least-squares slope over
+the last 2 s of reported states, at least 2 of them, or (presets ``cpu96v5`` to ``cpu96v7``) at least 3, so a jittered
+1 Hz feed never falls back to a two-point difference; ``cpu96v7`` takes the 1-s slope instead where the 2-s one lags
+it by more than the history's own noise allows (:func:`service.history._derive_adaptive`).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from service.history import DERIVE_MIN_STATES, DERIVE_WINDOW_S, Anchor, anchored
+from service.history import DERIVE_GAMMA, DERIVE_MIN_STATES, DERIVE_WINDOW_S, Anchor, anchored
 
 if TYPE_CHECKING:
     from service.history import ResampledHistory
@@ -86,6 +87,22 @@ class RasterSpec(BaseModel):
         default=DERIVE_MIN_STATES, ge=2, le=20,
         description="The derivation window (derive_window_s) widened back to at least this many reported states "
                     "(a 1 Hz feed's 1-s window holds two).")
+    derive_short_window_s: float | None = Field(
+        default=None, gt=0.0, le=10.0,
+        description="None: every derived state takes the derive_window_s slope. Set: the adaptive derivation, s: "
+                    "a state takes the slope over this shorter window (also widened to derive_min_states) where it "
+                    "differs from the derive_window_s one by more than derive_gamma x the sum of their standard "
+                    "errors, from the history's own noise (service.history._derive_adaptive).")
+    derive_gamma: float = Field(
+        default=DERIVE_GAMMA, gt=0.0, le=10.0,
+        description="The adaptive derivation's confidence factor (derive_short_window_s); unused without it.")
+
+    @model_validator(mode="after")
+    def _short_window_shorter(self) -> "RasterSpec":
+        if self.derive_short_window_s is not None and not self.derive_short_window_s < self.derive_window_s:
+            raise ValueError(f"derive_short_window_s {self.derive_short_window_s!r} must be shorter than "
+                             f"derive_window_s {self.derive_window_s!r}")
+        return self
 
     @model_validator(mode="after")
     def _agent_inside(self) -> "RasterSpec":
@@ -102,7 +119,8 @@ class RasterSpec(BaseModel):
     def resample_kwargs(self) -> dict[str, Any]:
         """What :func:`service.history.resample` takes from this spec: the history grid, the anchor, the derivation."""
         return {"steps": self.history_steps, "step_s": self.history_step_s, "anchor": self.anchor,
-                "derive_window_s": self.derive_window_s, "derive_min_states": self.derive_min_states}
+                "derive_window_s": self.derive_window_s, "derive_min_states": self.derive_min_states,
+                "derive_short_window_s": self.derive_short_window_s, "derive_gamma": self.derive_gamma}
 
     @property
     def origin_uv(self) -> tuple[float, float]:
@@ -123,13 +141,15 @@ class RasterSpec(BaseModel):
 
 
 def _preset(name: str, size_px: int, pixel_size_m: float, version: int = 1, anchor: Anchor = "newest",
-            derive_window_s: float = DERIVE_WINDOW_S, derive_min_states: int = DERIVE_MIN_STATES) -> RasterSpec:
+            derive_window_s: float = DERIVE_WINDOW_S, derive_min_states: int = DERIVE_MIN_STATES,
+            derive_short_window_s: float | None = None) -> RasterSpec:
     return RasterSpec(
         name=name,
         version=version,
         anchor=anchor,
         derive_window_s=derive_window_s,
         derive_min_states=derive_min_states,
+        derive_short_window_s=derive_short_window_s,
         size_px=size_px,
         pixel_size_m=pixel_size_m,
         agent_px=(size_px / 2.0, size_px / 4.0),
@@ -162,8 +182,12 @@ PRESETS: dict[str, RasterSpec] = {
     # version 6: version 5 centred on the dead-reckoned mean of the reported states of the last 20 s, weighted by age
     # (origin error −8 % on the 1 Hz fleet feed, −11 % on the training mix: bench/anchor_window.py)
     "cpu96v6": _preset("cpu96v6", 96, 1.0, version=2, anchor="dead_reckoned_20s_w5s", derive_min_states=3),
+    # version 7: version 6 with the adaptive derivation: a state's omitted accel / yaw rate is the 1-s slope where
+    # the 2-s one lags it by more than their noise allows (a precise feed through a turn's onset), else the 2-s one
+    "cpu96v7": _preset("cpu96v7", 96, 1.0, version=2, anchor="dead_reckoned_20s_w5s", derive_min_states=3,
+                       derive_short_window_s=1.0),
 }
-DEFAULT_PRESET = "cpu96v6"
+DEFAULT_PRESET = "cpu96v7"
 
 
 def get_preset(name: str) -> RasterSpec:

@@ -133,7 +133,8 @@ def test_fine_tuning_starts_from_the_checkpoint_and_keeps_its_config() -> None:
     with pytest.raises(ValueError, match="raster preset"):
         _init_model(cfg, samples("cpu96"))
     # the same drawing centred on the other anchor: a fine-tune may re-centre the model
-    other = {"cpu96v2": "cpu96v3", "cpu96v3": "cpu96v2", "cpu96v4": "cpu96v3", "cpu96v5": "cpu96v4", "cpu96v6": "cpu96v5"}[own]
+    other = {"cpu96v2": "cpu96v3", "cpu96v3": "cpu96v2", "cpu96v4": "cpu96v3", "cpu96v5": "cpu96v4", "cpu96v6": "cpu96v5",
+             "cpu96v7": "cpu96v6"}[own]
     assert _init_model(cfg, samples(other))[1].raster_preset == other
     with pytest.raises(ValueError, match="modes"):
         _init_model(TrainConfig(data="d", out="o", init_from="models/default.pt", drive_side="right", modes=3),

@@ -179,7 +179,8 @@ def test_recut_refuses_other_settings_and_mismatched_anchors(tmp_path: Path) -> 
 
 def test_baseline_figures_do_not_depend_on_the_anchor(tmp_path: Path) -> None:
     """The predictability figures (issue 12's calibration) score the physics baselines in each sample's own frame:
-    cut for the dead-reckoned anchor, the same windows give the same figures."""
+    cut for the dead-reckoned anchor, the same windows give the same EKF figures (the filter starts from the reported
+    states, whatever the frame); constant velocity starts at the frame's origin, so its figure moves with it."""
     from model_export.world.predictability import figures
 
     data = _dataset(tmp_path / "d", share=0.5)
@@ -188,8 +189,9 @@ def test_baseline_figures_do_not_depend_on_the_anchor(tmp_path: Path) -> None:
     assert np.abs(new["pose"][:, :2] - old["pose"][:, :2]).max() > 0.05
     near = np.ones(len(old["t"]), dtype=bool)
     a, b = figures(old, near), figures(new, near)
-    for key in ("ekf_ade_m", "ekf_fde_m", "cv_ade_m"):
+    for key in ("ekf_ade_m", "ekf_fde_m"):
         assert b[key] == pytest.approx(a[key], abs=1e-4), key
+    assert b["cv_ade_m"] != pytest.approx(a["cv_ade_m"], abs=1e-4)
 
 
 V4 = get_preset("cpu96v4")

@@ -5,6 +5,7 @@ derived columns."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -107,3 +108,78 @@ def test_recut_for_another_derivation_changes_only_the_derived_columns(tmp_path:
         np.testing.assert_array_equal(new.arrays["state"][~deg], old.arrays["state"][~deg])  # logged, not derived
         changed += int(np.sum(np.any(new.arrays["state"][deg] != old.arrays["state"][deg], axis=1)))
     assert changed > 0
+
+
+V6, V7 = get_preset("cpu96v6"), get_preset("cpu96v7")
+
+
+def _turn_onset(rate_hz: float, sigma_rad: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+    """12 s of headings at ``rate_hz`` with white noise ``sigma_rad``: straight, then the yaw rate ramping up at
+    0.1 rad/s² from 1.5 s before the newest state (a turn's onset). (t, heading, the newest true yaw rate)."""
+    t = np.arange(0.0, 12.0 + 1e-9, 1.0 / rate_hz)
+    onset = t[-1] - 1.5
+    heading = np.where(t > onset, 0.05 * (t - onset) ** 2, 0.0) + rng.normal(0.0, sigma_rad, len(t))
+    return t, heading, 0.1 * 1.5
+
+
+def test_adaptive_derivation_follows_a_precise_feed_and_keeps_a_noisy_one() -> None:
+    from service.history import _derive_adaptive, _scatter
+
+    rng = np.random.default_rng(7)
+    # a precise 2 Hz and 10 Hz feed through a turn's onset: the 2-s slope lags by about half its window, the
+    # adaptive one takes the 1-s slope there
+    for rate_hz in (2.0, 10.0):
+        errs = {"long": [], "short": [], "adaptive": []}
+        for _ in range(50):
+            t, h, truth = _turn_onset(rate_hz, 0.002, rng)
+            errs["long"].append(abs(_derive(h, t, 2.0, 3)[-1] - truth))
+            errs["short"].append(abs(_derive(h, t, 1.0, 3)[-1] - truth))
+            errs["adaptive"].append(abs(_derive_adaptive(h, t, 2.0, 1.0, 3)[-1] - truth))
+        mean = {k: float(np.mean(v)) for k, v in errs.items()}
+        assert mean["adaptive"] == pytest.approx(mean["short"], rel=0.05), (rate_hz, mean)
+        assert mean["adaptive"] < 0.6 * mean["long"], (rate_hz, mean)
+    # a noisy 2 Hz course (0.03 rad) on a steady turn: no lag to correct, the noise estimate keeps the 2-s slope
+    kept, errs_long, errs_adaptive, sigmas = 0, [], [], []
+    for _ in range(200):
+        t = np.arange(0.0, 12.0 + 1e-9, 0.5)
+        h = 0.1 * t + rng.normal(0.0, 0.03, len(t))
+        sigmas.append(_scatter(h, t))
+        a, b = _derive_adaptive(h, t, 2.0, 1.0, 3)[-1], _derive(h, t, 2.0, 3)[-1]
+        kept += int(a == b)
+        errs_long.append(abs(b - 0.1))
+        errs_adaptive.append(abs(a - 0.1))
+    assert 0.025 < np.median(sigmas) < 0.035  # the noise estimate finds the course's 0.03 rad
+    assert kept >= 180 and np.mean(errs_adaptive) < 1.05 * np.mean(errs_long)
+    # at 1 Hz both windows hold the same three states; with fewer than five states there is no noise estimate
+    t1 = np.arange(8.0)
+    h1 = 0.02 * t1**2
+    np.testing.assert_array_equal(_derive_adaptive(h1, t1, 2.0, 1.0, 3), _derive(h1, t1, 2.0, 3))
+    assert math.isnan(_scatter(h1[:4], t1[:4]))
+    np.testing.assert_array_equal(_derive_adaptive(h1[:4], t1[:4], 2.0, 1.0, 3), _derive(h1[:4], t1[:4], 2.0, 3))
+
+
+def test_adaptive_derivation_is_the_spec_s_and_older_specs_are_unchanged() -> None:
+    # cpu96v7 = cpu96v6 with the adaptive derivation; a model file without the fields derives as before
+    assert V7.model_copy(update={"name": "cpu96v6", "derive_short_window_s": None}) == V6
+    assert (V7.derive_short_window_s, V7.derive_gamma) == (1.0, 2.0) and V6.derive_short_window_s is None
+    old = V6.model_dump()
+    old.pop("derive_short_window_s"), old.pop("derive_gamma")
+    assert RasterSpec.model_validate(old) == V6
+    for bad in ({"derive_short_window_s": 2.0}, {"derive_short_window_s": 3.0}, {"derive_short_window_s": 0.0},
+                {"derive_gamma": 0.0}):
+        with pytest.raises(ValidationError):
+            RasterSpec.model_validate({**V7.model_dump(), **bad})
+    assert recentred("cpu96v6", V7) and recentred("cpu96v7", V6)
+    # through resample, as intake and the sample builder call it: accel and yaw rate adaptive, reported ones kept
+    rng = np.random.default_rng(3)
+    t, h, _ = _turn_onset(2.0, 0.002, rng)
+    speed = 5.0 + 0.05 * np.maximum(t - 10.0, 0.0) ** 2
+    x = np.cumsum(np.r_[0.0, np.diff(t)] * speed)
+    h6 = resample(t, x, np.zeros(len(t)), h, speed, **V6.resample_kwargs())
+    h7 = resample(t, x, np.zeros(len(t)), h, speed, **V7.resample_kwargs())
+    assert h7.yaw_rate[-1] == pytest.approx(_derive(h, t, 1.0, 3)[-1])
+    assert h6.yaw_rate[-1] == pytest.approx(_derive(h, t, 2.0, 3)[-1])
+    assert h7.accel[-1] == pytest.approx(_derive(speed, t, 1.0, 3)[-1])
+    np.testing.assert_array_equal(h7.x, h6.x)
+    given = resample(t, x, np.zeros(len(t)), h, speed, np.zeros(len(t)), np.full(len(t), 0.01), **V7.resample_kwargs())
+    np.testing.assert_allclose(given.yaw_rate, 0.01)

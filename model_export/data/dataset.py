@@ -43,6 +43,7 @@ from model_export.data.feeds import FeedMix, degrade
 from model_export.data.samples import MANOEUVRES, SPLITS, VEHICLE_TYPES
 from service.geometry import site_to_agent
 from service.history import (
+    DERIVE_GAMMA,
     DERIVE_MIN_STATES,
     DERIVE_WINDOW_S,
     RAW_ANCHOR_WINDOWS_S,
@@ -87,6 +88,8 @@ class ExtractConfig:
     #: :func:`build_samples` takes them from the preset too.
     derive_window_s: float = DERIVE_WINDOW_S
     derive_min_states: int = DERIVE_MIN_STATES
+    derive_short_window_s: float | None = None
+    derive_gamma: float = DERIVE_GAMMA
 
     @classmethod
     def for_spec(cls, spec: RasterSpec, **kwargs: Any) -> "ExtractConfig":
@@ -96,7 +99,8 @@ class ExtractConfig:
 
 def _sample_frame(spec: RasterSpec) -> dict[str, Any]:
     """The spec's settings that decide a sample's frame and inputs beyond its grid: the anchor and the derivation."""
-    return {"anchor": spec.anchor, "derive_window_s": spec.derive_window_s, "derive_min_states": spec.derive_min_states}
+    return {"anchor": spec.anchor, "derive_window_s": spec.derive_window_s, "derive_min_states": spec.derive_min_states,
+            "derive_short_window_s": spec.derive_short_window_s, "derive_gamma": spec.derive_gamma}
 
 
 def lookback_s(cfg: ExtractConfig, degraded: bool) -> float:
@@ -228,7 +232,8 @@ def extract_samples(cols: dict[str, npt.NDArray[Any]], cfg: ExtractConfig | None
                                         np.random.default_rng([*feed_key, j]), cfg.feeds, max_gap_s=cfg.max_gap_s)
             try:
                 rh = resample(*hist_cols, steps=k, step_s=step, max_gap_s=cfg.max_gap_s, anchor=cfg.anchor,
-                              derive_window_s=cfg.derive_window_s, derive_min_states=cfg.derive_min_states)
+                              derive_window_s=cfg.derive_window_s, derive_min_states=cfg.derive_min_states,
+                              derive_short_window_s=cfg.derive_short_window_s, derive_gamma=cfg.derive_gamma)
             except HistoryError:
                 skipped["bad_history"] += 1
                 continue

@@ -39,7 +39,7 @@ SAME_ARRAYS = ("track_id", "t", "vehicle", "degraded", "history", "history_len",
 #: more track than the source's (:func:`model_export.data.dataset.lookback_s`), so its feeds are drawn anew.
 FEED_ARRAYS = ("history", "history_len", "state")
 #: Of those, the ones holding derived accel / yaw rate, and their columns before those (compared alone when the new
-#: preset derives them otherwise: ``RasterSpec.derive_window_s`` / ``derive_min_states``).
+#: preset derives them otherwise: ``RasterSpec.derive_window_s`` / ``derive_min_states`` / ``derive_short_window_s``).
 DERIVED_COLUMNS = {"history": 5, "state": 1}
 
 
@@ -83,7 +83,8 @@ def recut(data: Path, preset: str, source_preset: str | None = None, progress: b
     # an anchor averaging more reported track draws each degraded feed over that longer track: its noise differs
     wider = any(lookback_s(cfg, d) != lookback_s(src_cfg, d) for d in (False, True))
     # another derivation of omitted accel / yaw rate changes those columns wherever a feed omitted them
-    derived = (spec.derive_window_s, spec.derive_min_states) != (src_full.derive_window_s, src_full.derive_min_states)
+    derive_keys = ("derive_window_s", "derive_min_states", "derive_short_window_s", "derive_gamma")
+    derived = any(getattr(spec, k) != getattr(src_full, k) for k in derive_keys)
     for split in SPLITS:
         with np.load(src_dir / f"{split}.npz") as old, np.load(new_dir / f"{split}.npz") as new:
             clean = ~old["degraded"].astype(bool) if wider and "degraded" in old else None

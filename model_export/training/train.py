@@ -246,13 +246,14 @@ def _model_config(cfg: TrainConfig, train: SampleSet) -> ModelConfig:
 
 def recentred(preset: str | None, spec: RasterSpec) -> bool:
     """Whether raster preset ``preset`` draws exactly as ``spec`` and differs only in its anchor (``RasterSpec.anchor``)
-    or in how omitted accel / yaw rate are derived (``derive_window_s`` / ``derive_min_states``): a checkpoint trained
+    or in how omitted accel / yaw rate are derived (``derive_*``): a checkpoint trained
     on it may be fine-tuned on (and served with) ``spec``."""
     try:
         old = get_preset(preset or "")
     except ValueError:
         return False
-    same = {k: getattr(spec, k) for k in ("name", "anchor", "derive_window_s", "derive_min_states")}
+    same = {k: getattr(spec, k) for k in ("name", "anchor", "derive_window_s", "derive_min_states",
+                                          "derive_short_window_s", "derive_gamma")}
     return old.model_copy(update=same) == spec
 
 
