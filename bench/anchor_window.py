@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -41,9 +42,11 @@ from service.maps import load_maps_dir  # noqa: E402
 COLUMNS = ("t", "x", "y", "heading", "speed", "accel", "yaw_rate")
 
 
-def origin_errors(tracks: dict[str, np.ndarray], mix: FeedMix, anchors: list[tuple[float, float | None]],
-                  samples: int, lookback_s: float, seed: int = 0) -> dict[str, float]:
-    """Mean distance (m) of each origin from the logged newest position over ``samples`` random windows."""
+def feed_windows(tracks: dict[str, np.ndarray], mix: FeedMix, samples: int, lookback_s: float, seed: int = 0,
+                 min_speed_mps: float | None = None) -> Iterator[tuple[list[np.ndarray], tuple[np.ndarray, ...]]]:
+    """``samples`` random windows with ``lookback_s`` of track each, every one as logged (the :data:`COLUMNS`, the
+    newest row last) and as ``mix`` feeds it (:func:`model_export.data.feeds.degrade`); with ``min_speed_mps`` only
+    windows whose newest logged speed exceeds it."""
     key = np.char.add(np.char.add(tracks["site_id"].astype(str), "/"), tracks["track_id"].astype(str))
     order = np.lexsort((tracks["t"], key))
     cols = {k: np.asarray(tracks[k])[order] for k in COLUMNS}
@@ -54,17 +57,25 @@ def origin_errors(tracks: dict[str, np.ndarray], mix: FeedMix, anchors: list[tup
     if not len(long_enough):
         raise SystemExit(f"no track is longer than {lookback_s + 1.0} s")
     rng = np.random.default_rng(seed)
-    errs: dict[str, list[float]] = {"newest": [], **{_label(a): [] for a in anchors}}
-    while len(errs["newest"]) < samples:
+    drawn = 0
+    while drawn < samples:
         j = int(rng.choice(long_enough))
         a, b = int(bounds[j]), int(bounds[j + 1])
         t = cols["t"][a:b].astype(np.float64)
         i = int(rng.integers(a, b))
-        if cols["t"][i] - t[0] < lookback_s:
+        if cols["t"][i] - t[0] < lookback_s or (min_speed_mps is not None and cols["speed"][i] <= min_speed_mps):
             continue
         sl = slice(a + int(np.searchsorted(t, float(cols["t"][i]) - lookback_s)), i + 1)
         raw = [cols[c][sl].astype(np.float64) for c in COLUMNS]
-        ts, xs, ys, hs, ss, _, _ = degrade(*raw, np.random.default_rng([seed, len(errs["newest"])]), mix)
+        yield raw, degrade(*raw, np.random.default_rng([seed, drawn]), mix)
+        drawn += 1
+
+
+def origin_errors(tracks: dict[str, np.ndarray], mix: FeedMix, anchors: list[tuple[float, float | None]],
+                  samples: int, lookback_s: float, seed: int = 0) -> dict[str, float]:
+    """Mean distance (m) of each origin from the logged newest position over ``samples`` random windows."""
+    errs: dict[str, list[float]] = {"newest": [], **{_label(a): [] for a in anchors}}
+    for raw, (ts, xs, ys, hs, ss, _, _) in feed_windows(tracks, mix, samples, lookback_s, seed):
         truth = (float(raw[1][-1]), float(raw[2][-1]))
         errs["newest"].append(math.dist((float(xs[-1]), float(ys[-1])), truth))
         for window_s, tau_s in anchors:
